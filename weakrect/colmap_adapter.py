@@ -1,0 +1,97 @@
+"""Every pycolmap call of weakrect lives here: its API has changed between releases.
+
+Tested against pycolmap 4.x (``estimate_relative_pose`` with camera + image points, returning a
+dict with ``cam2_from_cam1``, ``num_inliers``, ``inlier_mask``; ``refine_relative_pose``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+
+@dataclass
+class RelativePose:
+    """Camera-0 to camera-1 pose (``X1 = R @ X0 + t``, t a unit vector) and its RANSAC inliers."""
+
+    R: np.ndarray
+    t: np.ndarray
+    inlier_mask: np.ndarray
+
+
+def _camera(K: np.ndarray, width: int, height: int) -> "pycolmap.Camera":
+    return pycolmap.Camera(
+        model="PINHOLE", width=int(width), height=int(height),
+        params=[float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])],
+    )
+
+
+def estimate_relative_pose(
+    points0: np.ndarray,
+    points1: np.ndarray,
+    K: np.ndarray,
+    image_size: tuple[int, int],
+    max_error_px: float,
+    min_num_trials: int,
+    max_num_trials: int,
+    confidence: float,
+    seed: int,
+    refine: bool,
+) -> RelativePose | None:
+    """Five-point LO-RANSAC essential matrix with the cheirality check, optionally refined.
+
+    points0, points1: (N, 2) float64 undistorted pixel coordinates (OpenCV convention) of the same
+    pinhole camera ``K``; image_size is (width, height). Returns None when estimation fails.
+    """
+    width, height = image_size
+    camera = _camera(K, width, height)
+    options = pycolmap.RANSACOptions()
+    options.max_error = float(max_error_px)
+    options.min_num_trials = int(min_num_trials)
+    options.max_num_trials = int(max_num_trials)
+    options.confidence = float(confidence)
+    options.random_seed = int(seed)
+    p0 = np.ascontiguousarray(points0, dtype=np.float64)
+    p1 = np.ascontiguousarray(points1, dtype=np.float64)
+    try:
+        result = pycolmap.estimate_relative_pose(camera, p0, camera, p1, options)
+    except (RuntimeError, ValueError):
+        return None
+    if not result or int(result["num_inliers"]) < 5:
+        return None
+    pose = result["cam2_from_cam1"]
+    mask = np.asarray(result["inlier_mask"], dtype=bool).reshape(-1)
+    if refine:
+        pose = _refine(pose, camera, p0, p1, mask) or pose
+    return _to_relative_pose(pose, mask)
+
+
+def refine_relative_pose(
+    R: np.ndarray, t: np.ndarray, points0: np.ndarray, points1: np.ndarray, inlier_mask: np.ndarray,
+    K: np.ndarray, image_size: tuple[int, int],
+) -> RelativePose | None:
+    """Non-linear refinement (tangent Sampson error) of a pose (R, t) over the masked correspondences."""
+    camera = _camera(K, *image_size)
+    start = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(R, np.float64)), np.asarray(t, np.float64).reshape(3))
+    mask = np.asarray(inlier_mask, dtype=bool).reshape(-1)
+    pose = _refine(start, camera, np.ascontiguousarray(points0, np.float64), np.ascontiguousarray(points1, np.float64), mask)
+    return None if pose is None else _to_relative_pose(pose, mask)
+
+
+def _refine(pose, camera, p0, p1, mask):
+    try:
+        refined = pycolmap.refine_relative_pose(pose, camera, p0, camera, p1, mask)
+    except (RuntimeError, ValueError):
+        return None
+    return refined["cam2_from_cam1"] if refined else None
+
+
+def _to_relative_pose(pose, mask: np.ndarray) -> RelativePose | None:
+    R = np.asarray(pose.rotation.matrix(), dtype=np.float64)
+    t = np.asarray(pose.translation, dtype=np.float64).reshape(3)
+    norm = np.linalg.norm(t)
+    if not np.all(np.isfinite(R)) or not np.isfinite(norm) or norm == 0:
+        return None
+    return RelativePose(R=R, t=t / norm, inlier_mask=mask)

@@ -1,0 +1,160 @@
+"""Rotations and the relative-pose stage (five-point RANSAC essential matrix via pycolmap).
+
+Conventions (CONVENTIONS.md): a relative pose (R, t) maps camera-0 to camera-1 coordinates,
+``X1 = R @ X0 + t``; pixels are OpenCV's (centre of the top-left pixel is (0, 0)).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import colmap_adapter
+from .config import require
+
+
+def so3_exp(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a Rodrigues vector (3,), radians."""
+    return Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix()
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rodrigues vector (3,), radians, of a rotation matrix (3, 3)."""
+    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec()
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle of a rotation matrix in degrees (numerically stable near zero)."""
+    return float(np.degrees(np.linalg.norm(so3_log(R))))
+
+
+def rectifying_rotations(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Half-rotations (R0, R1) with ``R1 @ R @ R0.T == I``: R0 = exp(+r/2), R1 = exp(-r/2), r = log(R)."""
+    r = so3_log(R)
+    return so3_exp(r / 2.0), so3_exp(-r / 2.0)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrix [v]x of a 3-vector."""
+    x, y, z = np.asarray(v, dtype=np.float64)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def sampson_error_px(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Sampson distance (N,) in pixels of correspondences to the epipolar geometry of (R, t, K)."""
+    Kinv = np.linalg.inv(K)
+    F = Kinv.T @ skew(t) @ R @ Kinv
+    x0 = np.column_stack([points0, np.ones(len(points0))])
+    x1 = np.column_stack([points1, np.ones(len(points1))])
+    Fx0 = x0 @ F.T
+    Ftx1 = x1 @ F
+    num = np.sum(x1 * Fx0, axis=1)
+    den = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
+
+
+def rotation_removed_parallax_px(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Per-correspondence displacement (N,) in pixels left once the rotation R is removed.
+
+    The first frame's points are mapped by the infinite homography ``K R inv(K)``; what is left
+    between them and the second frame's points is the translational (depth-carrying) flow.
+    """
+    H = K @ R @ np.linalg.inv(K)
+    x0 = np.column_stack([points0, np.ones(len(points0))]) @ H.T
+    mapped = x0[:, :2] / x0[:, 2:3]
+    return np.linalg.norm(points1 - mapped, axis=1)
+
+
+def homography_poses(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, threshold_px: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Distinct (R, unit t) of the decomposition of a RANSAC homography of the correspondences.
+
+    These are the poses a planar scene cannot tell apart from the true one; a pure rotation gives
+    t = 0 and no pose here.
+    """
+    if len(points0) < 8:
+        return []
+    H, _ = cv2.findHomography(points0.astype(np.float64), points1.astype(np.float64), cv2.RANSAC, threshold_px,
+                              maxIters=2000, confidence=0.999)
+    if H is None:
+        return []
+    _, rotations, translations, _ = cv2.decomposeHomographyMat(H, K)
+    poses = []
+    for Rh, th in zip(rotations, translations):
+        th = th.reshape(3)
+        norm = np.linalg.norm(th)
+        if norm > 1e-9 and all(rotation_angle_deg(Rh @ R.T) > 1e-6 or abs(t @ th / norm) < 0.999 for R, t in poses):
+            poses.append((Rh, th / norm))
+    return poses
+
+
+def planar_ambiguity_deg(
+    points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+    threshold_px: float, min_support: float,
+) -> float:
+    """Largest rotation gap (deg) between R and a homography pose that explains the inliers as well.
+
+    On a planar scene the essential matrix has a competing solution. The inliers' homography is
+    decomposed; each of its poses whose epipolar geometry keeps at least ``min_support`` of the
+    inliers that (R, t) keeps is a rival, and the largest rotation gap to a rival is returned
+    (0 when the data rule every rival out).
+    """
+    poses = homography_poses(points0, points1, K, 2.0 * threshold_px)
+    if not poses:
+        return 0.0
+    reference = int((sampson_error_px(points0, points1, K, R, t) <= threshold_px).sum())
+    gaps = [rotation_angle_deg(Rh @ R.T) for Rh, th in poses
+            if (sampson_error_px(points0, points1, K, Rh, th) <= threshold_px).sum() >= min_support * reference]
+    return max(gaps, default=0.0)
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """Relative-pose stage settings."""
+
+    max_error_px: float = 1.0  # RANSAC inlier threshold (tangent Sampson error)
+    min_num_trials: int = 100  # pycolmap's default 1000 costs time without gaining accuracy here
+    max_num_trials: int = 10000
+    confidence: float = 0.9999
+    refine: bool = True  # non-linear refinement on the inliers after LO-RANSAC
+    seed: int = 0
+
+    def validate(self) -> None:
+        require(self.max_error_px > 0, "pose max_error_px must be > 0")
+        require(1 <= self.min_num_trials <= self.max_num_trials, "pose needs 1 <= min_num_trials <= max_num_trials")
+        require(0 < self.confidence < 1, "pose confidence must be in (0, 1)")
+
+
+@dataclass
+class PoseEstimate:
+    R: np.ndarray
+    t: np.ndarray
+    inlier_mask: np.ndarray
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inlier_mask.sum())
+
+
+def estimate_pose(
+    points0: np.ndarray, points1: np.ndarray, K: np.ndarray, image_size: tuple[int, int], config: PoseConfig, seed: int = 0
+) -> PoseEstimate | None:
+    """Relative pose of a pair from undistorted pixel correspondences (N, 2); None when it fails.
+
+    ``seed`` is mixed with ``config.seed`` so each pair gets its own reproducible RANSAC stream.
+    Inliers are recounted against the final (refined) pose with the same threshold.
+    """
+    if len(points0) < 5:
+        return None
+    result = colmap_adapter.estimate_relative_pose(
+        points0, points1, K, image_size,
+        max_error_px=config.max_error_px, min_num_trials=config.min_num_trials,
+        max_num_trials=config.max_num_trials, confidence=config.confidence,
+        seed=(config.seed * 1_000_003 + seed) % (2**31 - 1), refine=config.refine,
+    )
+    if result is None:
+        return None
+    err = sampson_error_px(points0, points1, K, result.R, result.t)
+    return PoseEstimate(R=result.R, t=result.t, inlier_mask=err <= config.max_error_px)

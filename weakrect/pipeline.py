@@ -1,0 +1,477 @@
+"""`weakrect preprocess`: raw sequences -> sharded HDF5 dataset of weakly rectified pairs.
+
+The driver validates every input before any work starts, splits each sequence into work units
+(a bounded run of key frames with their candidate pairs), runs the units through joblib (local
+processes or a Dask cluster), and writes the manifest last. Each unit writes its own shard
+atomically, so an interrupted run resumes by skipping the units whose shard is complete and was
+made by the same configuration.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import shutil
+import time
+import zlib
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+
+from . import __version__, filters, geometry, matching, rectify, shards, sources
+from .config import fingerprint, merge, require, to_dict
+from .errors import ConfigError, InputError
+from .filters import FilterConfig
+from .geometry import PoseConfig
+from .matching import MatchingConfig
+from .rectify import RectifyConfig
+from .sampling import SamplingConfig, Unit, key_frame_indices, work_units
+
+log = logging.getLogger("weakrect")
+
+RUN_FILE = ".weakrect-run.json"
+WORK_DIR = ".work"
+STAGES = ("decode", "sift", "match", "gms", "pose", "warp", "write")
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    """Every setting that changes what `weakrect preprocess` writes."""
+
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    rectify: RectifyConfig = field(default_factory=RectifyConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "PreprocessConfig":
+        """Strict merge of a nested dict ``{"sampling": {...}, ...}``; unknown keys are errors."""
+        parts = {"sampling": SamplingConfig, "matching": MatchingConfig, "pose": PoseConfig,
+                 "rectify": RectifyConfig, "filter": FilterConfig}
+        unknown = sorted(set(values) - set(parts))
+        if unknown:
+            raise ConfigError(f"unknown config section(s): {', '.join(unknown)}")
+        return cls(**{name: merge(kind, values.get(name)) for name, kind in parts.items()})
+
+    def validate(self) -> None:
+        for part in (self.sampling, self.matching, self.pose, self.rectify, self.filter):
+            part.validate()
+
+
+@dataclass
+class SequencePlan:
+    """A validated sequence with its key frames, ready to be cut into units."""
+
+    sequence: sources.Sequence
+    key_names: list[str]  # frame names relative to the sequence folder ("000120" for videos)
+    key_paths: list[Path]  # where each key frame is read from (the video cache for videos)
+    num_frames: int
+    image_size: tuple[int, int] | None
+    skipped: str | None = None
+
+
+@dataclass
+class UnitTask:
+    """All a worker needs to run one unit; plain data so it pickles to any backend."""
+
+    unit: Unit
+    key_names: list[str]
+    key_paths: list[str]
+    image_size: tuple[int, int]
+    K: np.ndarray
+    distortion: np.ndarray | None
+    config: PreprocessConfig
+    shard_path: str
+    shard_rel: str
+    fingerprint: str
+
+
+# ---------------------------------------------------------------------------------------------
+# Work of one unit (runs in a worker process)
+
+
+def _pair_seed(sequence: str, frame0: str, frame1: str) -> int:
+    return zlib.crc32(f"{sequence}\0{frame0}\0{frame1}".encode()) & 0x7FFFFFFF
+
+
+def run_unit(task: UnitTask) -> dict[str, Any]:
+    """Process one unit and write its shard; returns the unit's statistics (JSON-ready)."""
+    cv2.setNumThreads(1)  # parallelism comes from joblib, one unit per worker
+    cfg = task.config
+    timings = Counter()
+    unit = task.unit
+    images: dict[int, np.ndarray | None] = {}
+    feats: dict[int, matching.Features] = {}
+    corrupt: list[str] = []
+    for key in unit.keys:
+        t0 = time.perf_counter()
+        image = sources.read_frame(Path(task.key_paths[key]))
+        timings["decode"] += time.perf_counter() - t0
+        if image is not None and (image.shape[1], image.shape[0]) != tuple(task.image_size):
+            raise InputError(
+                f"frame {task.key_paths[key]} is {image.shape[1]}x{image.shape[0]}, but the sequence "
+                f"{unit.sequence!r} has {task.image_size[0]}x{task.image_size[1]} frames (mixed frame sizes)")
+        images[key] = image
+        if image is None:
+            corrupt.append(task.key_names[key])
+            continue
+        t0 = time.perf_counter()
+        feats[key] = matching.extract_features(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), cfg.matching)
+        timings["sift"] += time.perf_counter() - t0
+
+    records: list[shards.PairRecord] = []
+    rejected = Counter()
+    for i, j in unit.pairs:
+        if images[i] is None or images[j] is None:
+            rejected[filters.CORRUPT_FRAME] += 1
+            continue
+        record, reason = _process_pair(task, i, j, images, feats, timings)
+        if record is None:
+            rejected[reason] += 1
+        else:
+            records.append(record)
+
+    t0 = time.perf_counter()
+    stats = {
+        "fingerprint": task.fingerprint,
+        "sequence": unit.sequence,
+        "unit": unit.index,
+        "anchors": [unit.start, unit.stop],
+        "candidate_pairs": len(unit.pairs),
+        "kept_pairs": len(records),
+        "rejected": dict(sorted(rejected.items())),
+        "corrupt_frames": sorted(set(corrupt)),
+    }
+    shards.write_shard(task.shard_path, records, stats)
+    timings["write"] += time.perf_counter() - t0
+    return {**stats, "shard": task.shard_rel, "timings": dict(timings), "reused": False}
+
+
+def _process_pair(task: UnitTask, i: int, j: int, images, feats, timings) -> tuple[shards.PairRecord | None, str | None]:
+    cfg = task.config
+    f0, f1 = feats[i], feats[j]
+    t0 = time.perf_counter()
+    m = matching.ratio_test_matches(f0, f1, cfg.matching.ratio)
+    t1 = time.perf_counter()
+    timings["match"] += t1 - t0
+    if cfg.matching.gms:
+        m = matching.gms_filter(f0, f1, m, cfg.matching)
+    timings["gms"] += time.perf_counter() - t1
+    if len(m) < cfg.filter.min_matches:
+        return None, filters.TOO_FEW_MATCHES
+
+    t0 = time.perf_counter()
+    K, dist = task.K, task.distortion
+    p0 = rectify.undistort_points(f0.points[m[:, 0]], K, dist)
+    p1 = rectify.undistort_points(f1.points[m[:, 1]], K, dist)
+    name0, name1 = task.key_names[i], task.key_names[j]
+    pose = geometry.estimate_pose(p0, p1, K, task.image_size, cfg.pose, seed=_pair_seed(task.unit.sequence, name0, name1))
+    if pose is None:
+        timings["pose"] += time.perf_counter() - t0
+        return None, filters.ESTIMATION_FAILED
+    inl = pose.inlier_mask
+    parallax = float(np.median(geometry.rotation_removed_parallax_px(p0[inl], p1[inl], K, pose.R))) if inl.any() else 0.0
+    ambiguity = geometry.planar_ambiguity_deg(p0[inl], p1[inl], K, pose.R, pose.t, cfg.pose.max_error_px, cfg.filter.rival_support)
+    timings["pose"] += time.perf_counter() - t0
+    reason = filters.pose_rejection(len(m), pose.num_inliers, ambiguity, parallax, cfg.filter)
+    if reason:
+        return None, reason
+
+    t0 = time.perf_counter()
+    R0, R1 = geometry.rectifying_rotations(pose.R)
+    plan = rectify.plan_crop(K, dist, R0, R1, task.image_size, cfg.rectify)
+    reason = filters.crop_rejection(plan.crop_fraction, plan.aspect_distortion, cfg.filter) if plan.rect else filters.CROP_TOO_SMALL
+    if reason:
+        timings["warp"] += time.perf_counter() - t0
+        return None, reason
+    out = rectify.rectify_pair(images[i], images[j], K, dist, R0, R1, plan, cfg.rectify)
+    timings["warp"] += time.perf_counter() - t0
+    record = shards.PairRecord(
+        image0=out.image0, image1=out.image1, K=out.K, R=pose.R, t=pose.t, R0=R0, R1=R1,
+        sequence=task.unit.sequence, frame0=name0, frame1=name1, num_inliers=pose.num_inliers,
+        H0=out.H0, H1=out.H1, K_source=K,
+        attrs={
+            "num_matches": int(len(m)),
+            "inlier_ratio": float(pose.num_inliers / len(m)),
+            "parallax_px": parallax,
+            "ambiguity_deg": ambiguity,
+            "rotation_deg": geometry.rotation_angle_deg(pose.R),
+            "crop": np.asarray(out.crop, dtype=np.int64),
+            "crop_fraction": float(out.crop_fraction),
+            "aspect_distortion": float(out.aspect_distortion),
+        },
+    )
+    return record, None
+
+
+# ---------------------------------------------------------------------------------------------
+# The driver
+
+
+def _safe_name(name: str) -> str:
+    """A file-name-safe, collision-free form of a sequence name."""
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "seq"
+    return f"{stem[:80]}-{zlib.crc32(name.encode()) & 0xFFFFFFFF:08x}"
+
+
+def plan_sequences(seqs: list[sources.Sequence], every: int) -> list[SequencePlan]:
+    """Select key frames and check frame sizes; videos are checked to decode (frames cached later)."""
+    plans = []
+    for seq in seqs:
+        if seq.kind == "frames":
+            names = [seq.frames[i] for i in key_frame_indices(len(seq.frames), every)]
+            paths = [seq.path / n for n in names]
+            size = None
+            for path in paths:
+                got = sources.image_size_from_header(path)
+                if got is None:
+                    continue  # decoded later; a corrupt frame is skipped with a warning
+                if size is None:
+                    size = got
+                elif got != size:
+                    raise InputError(f"frame {path} is {got[0]}x{got[1]}, but earlier frames of sequence "
+                                     f"{seq.name!r} are {size[0]}x{size[1]} (mixed frame sizes)")
+            plans.append(SequencePlan(seq, names, paths, len(seq.frames), size))
+        else:
+            plans.append(SequencePlan(seq, [], [], 0, _probe_video(seq.path)))
+    return plans
+
+
+def _probe_video(path: Path) -> tuple[int, int]:
+    for _, frame in sources.iter_video_frames(path, 1):
+        return frame.shape[1], frame.shape[0]
+    raise InputError(f"video {path}: no frame could be decoded")
+
+
+def _cache_video(plan: SequencePlan, every: int, cache: Path, progress) -> None:
+    """Decode a video's key frames once into a lossless cache (streamed; resumable)."""
+    done = cache / "done.json"
+    if done.is_file():
+        info = json.loads(done.read_text())
+    else:
+        cache.mkdir(parents=True, exist_ok=True)
+        names, count = [], 0
+        for index, frame in sources.iter_video_frames(plan.sequence.path, every):
+            if (frame.shape[1], frame.shape[0]) != plan.image_size:
+                raise InputError(f"video {plan.sequence.path}: frame {index} changes size (mixed frame sizes)")
+            name = sources.video_frame_name(index)
+            tmp = cache / f"{name}.tmp.png"
+            cv2.imwrite(str(tmp), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            os.replace(tmp, cache / f"{name}.png")
+            names.append(name)
+            count = index + 1
+            progress("video", sequence=plan.sequence.name, frames=count)
+        info = {"names": names, "decoded_until": count}
+        tmp = cache / "done.json.tmp"
+        tmp.write_text(json.dumps(info))
+        os.replace(tmp, done)
+    plan.key_names = info["names"]
+    plan.key_paths = [cache / f"{n}.png" for n in info["names"]]
+    plan.num_frames = int(info["decoded_until"])
+
+
+def _prepare_output(out: Path, fp: str, overwrite: bool) -> None:
+    """Refuse to mix configurations in one OUTPUT; clear it on --overwrite; drop partial files."""
+    run_file = out / RUN_FILE
+    if out.exists() and not out.is_dir():
+        raise InputError(f"output {out} exists and is not a folder")
+    ours = [out / RUN_FILE, out / shards.MANIFEST, out / shards.SHARD_DIR, out / WORK_DIR]
+    if out.is_dir() and any(out.iterdir()):
+        if not run_file.is_file() and not (out / shards.MANIFEST).is_file():
+            raise InputError(f"output {out} is a non-empty folder that is not a weakrect dataset; choose an empty or new folder")
+        previous = json.loads(run_file.read_text()).get("fingerprint") if run_file.is_file() else None
+        if previous != fp:
+            if not overwrite:
+                raise ConfigError(
+                    f"output {out} holds a dataset made with a different configuration or input; "
+                    f"pass --overwrite to replace it, or choose another OUTPUT")
+            for path in ours:
+                if path.is_dir():
+                    shutil.rmtree(path)
+                elif path.exists():
+                    path.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    for partial in (out / shards.SHARD_DIR).glob("*" + shards.PARTIAL_SUFFIX) if (out / shards.SHARD_DIR).is_dir() else []:
+        partial.unlink()
+
+
+def _identity(plans: list[SequencePlan], config: PreprocessConfig) -> dict[str, Any]:
+    return {
+        "format_version": shards.VERSION,
+        "config": to_dict(config),
+        "sequences": [
+            {"name": p.sequence.name, "kind": p.sequence.kind, "path": str(p.sequence.path.resolve()),
+             "frames": p.sequence.frames if p.sequence.kind == "frames" else None,
+             "K": p.sequence.K.tolist(),
+             "distortion": None if p.sequence.distortion is None else np.asarray(p.sequence.distortion).tolist()}
+            for p in plans
+        ],
+    }
+
+
+def _noop_progress(event: str, **info: Any) -> None:
+    pass
+
+
+def preprocess(
+    input_path: str | os.PathLike,
+    output: str | os.PathLike,
+    config: PreprocessConfig | None = None,
+    intrinsics: np.ndarray | None = None,
+    distortion: np.ndarray | None = None,
+    jobs: int = 1,
+    backend: str = "loky",
+    scheduler: str | None = None,
+    overwrite: bool = False,
+    progress: Callable[..., None] = _noop_progress,
+) -> dict[str, Any]:
+    """Run the whole pipeline; returns the manifest (also written to OUTPUT/manifest.json).
+
+    ``progress(event, **info)`` is called with events ``plan``, ``video``, ``unit`` and ``done``.
+    Raises InputError/ConfigError for bad input before anything is written.
+    """
+    config = config or PreprocessConfig()
+    config.validate()
+    require(jobs >= 1 or jobs == -1, "--jobs must be >= 1 (or -1 for all cores)")
+    require(backend in ("loky", "dask", "sequential"), "--backend must be loky, dask or sequential")
+    if backend == "dask" and not scheduler:
+        raise ConfigError("--backend dask needs --scheduler ADDRESS (e.g. tcp://host:8786)")
+    out = Path(output)
+    seqs = sources.discover_sequences(input_path, intrinsics, distortion)
+    plans = plan_sequences(seqs, config.sampling.every)
+    identity = _identity(plans, config)
+    fp = fingerprint(identity)
+    _prepare_output(out, fp, overwrite)
+    run_file = out / RUN_FILE
+    if not run_file.is_file():
+        run_file.write_text(json.dumps({"fingerprint": fp, "weakrect": __version__}, indent=2) + "\n")
+
+    for plan in plans:
+        if plan.sequence.kind == "video":
+            _cache_video(plan, config.sampling.every, out / WORK_DIR / "frames" / _safe_name(plan.sequence.name), progress)
+
+    tasks, reused, warnings = [], [], []
+    seq_units: dict[str, list[str]] = {}
+    for plan in plans:
+        name = plan.sequence.name
+        seq_units[name] = []
+        units = work_units(name, len(plan.key_names), config.sampling)
+        if not units:
+            plan.skipped = f"too short to form a pair ({len(plan.key_names)} key frame(s) at --every {config.sampling.every})"
+            warnings.append(f"sequence {name!r} skipped: {plan.skipped}")
+            continue
+        for unit in units:
+            rel = f"{shards.SHARD_DIR}/{_safe_name(name)}.u{unit.index:05d}.h5"
+            seq_units[name].append(rel)
+            path = out / rel
+            if path.is_file():
+                try:
+                    attrs = shards.read_unit_attrs(path)
+                except Exception:  # an unreadable shard is redone, never trusted
+                    attrs = None
+                if attrs and attrs.get("fingerprint") == fp:
+                    reused.append({**attrs, "shard": rel, "timings": {}, "reused": True})
+                    continue
+                path.unlink()
+            tasks.append(UnitTask(unit, plan.key_names, [str(p) for p in plan.key_paths], plan.image_size or (0, 0),
+                                  plan.sequence.K, plan.sequence.distortion, config, str(path), rel, fp))
+    for w in warnings:
+        log.warning(w)
+    total_pairs = sum(len(t.unit.pairs) for t in tasks) + sum(r["candidate_pairs"] for r in reused)
+    progress("plan", units=len(tasks) + len(reused), reused_units=len(reused), pairs=total_pairs,
+             reused_pairs=sum(r["candidate_pairs"] for r in reused), sequences=len(plans))
+
+    results = list(reused)
+    for result in _run_tasks(tasks, jobs, backend, scheduler):
+        for frame in result["corrupt_frames"]:
+            log.warning("corrupt or unreadable frame skipped: %s/%s", result["sequence"], frame)
+        results.append(result)
+        progress("unit", **result)
+
+    manifest = _manifest(out, plans, results, seq_units, config, fp, identity, intrinsics, distortion, jobs, backend)
+    shards.write_manifest(out, manifest)
+    progress("done", manifest=manifest)
+    return manifest
+
+
+def _run_tasks(tasks: list[UnitTask], jobs: int, backend: str, scheduler: str | None):
+    if not tasks:
+        return
+    if backend == "sequential" or (jobs == 1 and backend == "loky"):
+        for task in tasks:
+            yield run_unit(task)
+        return
+    import joblib
+
+    if backend == "dask":
+        try:
+            from dask.distributed import Client
+        except ImportError as exc:
+            raise ConfigError("--backend dask needs the optional extra: pip install 'weakrect[dask]'") from exc
+        with Client(scheduler) as client:  # noqa: F841 (joblib's dask backend finds the client)
+            with joblib.parallel_config(backend="dask"):
+                yield from joblib.Parallel(n_jobs=-1, return_as="generator_unordered")(joblib.delayed(run_unit)(t) for t in tasks)
+        return
+    with joblib.parallel_config(backend="loky", inner_max_num_threads=1):
+        yield from joblib.Parallel(n_jobs=jobs, return_as="generator_unordered", pre_dispatch="2*n_jobs")(
+            joblib.delayed(run_unit)(t) for t in tasks)
+
+
+def _manifest(out, plans, results, seq_units, config, fp, identity, intrinsics, distortion, jobs, backend) -> dict[str, Any]:
+    by_shard = {r["shard"]: r for r in results}
+    sequences, shard_list = [], []
+    totals = Counter()
+    for plan in plans:
+        name = plan.sequence.name
+        rejected, corrupt = Counter(), set()
+        cand = kept = 0
+        for rel in seq_units[name]:
+            r = by_shard[rel]
+            cand += r["candidate_pairs"]
+            kept += r["kept_pairs"]
+            rejected.update(r["rejected"])
+            corrupt.update(r["corrupt_frames"])
+            shard_list.append({"path": rel, "num_pairs": r["kept_pairs"], "sequence": name, "unit": r["unit"]})
+        entry = {
+            "name": name, "kind": plan.sequence.kind, "path": str(plan.sequence.path),
+            "intrinsics": plan.sequence.intrinsics_source,
+            "frames": plan.num_frames, "key_frames": len(plan.key_names),
+            "candidate_pairs": cand, "kept_pairs": kept,
+            "rejected": {reason: int(rejected.get(reason, 0)) for reason in filters.REASONS},
+            "corrupt_frames": sorted(corrupt, key=sources.natural_key),
+            "skipped": plan.skipped,
+        }
+        sequences.append(entry)
+        for key in ("frames", "key_frames", "candidate_pairs", "kept_pairs"):
+            totals[key] += entry[key]
+        for reason, n in entry["rejected"].items():
+            totals["rejected." + reason] += n
+        totals["corrupt_frames"] += len(corrupt)
+        totals["skipped_sequences"] += plan.skipped is not None
+    return {
+        "format": shards.FORMAT,
+        "version": shards.VERSION,
+        "weakrect_version": __version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "fingerprint": fp,
+        "num_pairs": int(totals["kept_pairs"]),
+        "config": to_dict(config),
+        "options": {
+            "intrinsics": None if intrinsics is None else np.asarray(intrinsics).tolist(),
+            "distortion": None if distortion is None else np.asarray(distortion).tolist(),
+            "jobs": jobs, "backend": backend,
+        },
+        "shards": shard_list,
+        "sequences": sequences,
+        "totals": {
+            **{k: int(totals[k]) for k in ("frames", "key_frames", "candidate_pairs", "kept_pairs", "corrupt_frames", "skipped_sequences")},
+            "rejected": {reason: int(totals["rejected." + reason]) for reason in filters.REASONS},
+        },
+    }
