@@ -91,7 +91,7 @@ S, M, P, R, F = SamplingConfig(), MatchingConfig(), PoseConfig(), RectifyConfig(
 @click.option("--min-inliers", default=F.min_inliers, help="Reject pairs with fewer essential-matrix inliers.")
 @click.option("--min-inlier-ratio", default=F.min_inlier_ratio, help="Reject pairs with inliers / matches below this.")
 @click.option("--max-ambiguity", default=F.max_ambiguity_deg, help="Reject pairs whose rotation a planar rival contradicts by more than this, deg.")
-@click.option("--rival-support", default=F.rival_support, help="Share of the inliers a planar rival pose must keep to count.")
+@click.option("--rival-cost-ratio", default=F.rival_cost_ratio, help="A planar rival pose within this factor of the pose's MSAC cost counts.")
 @click.option("--min-parallax", default=F.min_parallax_px, help="Reject pairs whose median flow without rotation is below this, px.")
 @click.option("--min-crop", default=F.min_crop_fraction, help="Reject pairs whose overlap crop keeps less of the frame area.")
 @click.option("--max-aspect-distortion", default=F.max_aspect_distortion, help="Reject pairs whose crop must be stretched more than this to fit --size.")
@@ -104,7 +104,7 @@ S, M, P, R, F = SamplingConfig(), MatchingConfig(), PoseConfig(), RectifyConfig(
 def preprocess(ctx: click.Context, input_path: str, output: str, intrinsics, distortion, every, k, unit_size,
                max_keypoints, contrast_threshold, ratio, gms, gms_threshold, max_error, min_trials, max_trials,
                confidence, seed, size, interpolation, min_matches, min_inliers, min_inlier_ratio, max_ambiguity,
-               rival_support, min_parallax, min_crop, max_aspect_distortion, jobs, backend, scheduler, overwrite, quiet) -> None:
+               rival_cost_ratio, min_parallax, min_crop, max_aspect_distortion, jobs, backend, scheduler, overwrite, quiet) -> None:
     """Turn raw sequences under INPUT into a dataset of weakly rectified pairs in OUTPUT."""
     from . import sources
     from .pipeline import PreprocessConfig, preprocess as run
@@ -118,7 +118,7 @@ def preprocess(ctx: click.Context, input_path: str, output: str, intrinsics, dis
                  "confidence": confidence, "seed": seed},
         "rectify": {"width": width, "height": height, "interpolation": interpolation},
         "filter": {"min_matches": min_matches, "min_inliers": min_inliers, "min_inlier_ratio": min_inlier_ratio,
-                   "max_ambiguity_deg": max_ambiguity, "rival_support": rival_support, "min_parallax_px": min_parallax,
+                   "max_ambiguity_deg": max_ambiguity, "rival_cost_ratio": rival_cost_ratio, "min_parallax_px": min_parallax,
                    "min_crop_fraction": min_crop, "max_aspect_distortion": max_aspect_distortion},
     })
     K = sources.parse_intrinsics_option(intrinsics) if intrinsics else None

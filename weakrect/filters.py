@@ -29,7 +29,7 @@ class FilterConfig:
     min_inlier_ratio: float = 0.5  # inliers / GMS matches
     min_parallax_px: float = 2.0  # median translational flow of the inliers once rotation is removed
     max_ambiguity_deg: float = 1.0  # rotation gap to an equally supported planar rival pose
-    rival_support: float = 0.9  # a homography pose keeping this share of the inliers is a rival
+    rival_cost_ratio: float = 2.0  # a homography pose within this factor of the pose's MSAC cost is a rival
     min_crop_fraction: float = 0.5  # overlap crop area / source frame area
     max_aspect_distortion: float = 0.25  # max(sx, sy) / min(sx, sy) - 1 of the crop's resize
 
@@ -38,7 +38,7 @@ class FilterConfig:
         require(self.min_inliers >= 5, "min_inliers must be >= 5")
         require(0 <= self.min_inlier_ratio <= 1, "min_inlier_ratio must be in [0, 1]")
         require(self.max_ambiguity_deg >= 0, "max_ambiguity_deg must be >= 0")
-        require(0 < self.rival_support <= 1, "rival_support must be in (0, 1]")
+        require(self.rival_cost_ratio >= 1, "rival_cost_ratio must be >= 1")
         require(self.min_parallax_px >= 0, "min_parallax_px must be >= 0")
         require(0 < self.min_crop_fraction <= 1, "min_crop_fraction must be in (0, 1]")
         require(self.max_aspect_distortion >= 0, "max_aspect_distortion must be >= 0")

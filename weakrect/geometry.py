@@ -90,23 +90,29 @@ def homography_poses(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, th
     return poses
 
 
+def msac_cost(errors_px: np.ndarray, threshold_px: float) -> float:
+    """Truncated quadratic (MSAC) cost of residuals: how well a hypothesis explains all matches."""
+    return float(np.square(np.minimum(errors_px, threshold_px)).sum())
+
+
 def planar_ambiguity_deg(
     points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-    threshold_px: float, min_support: float,
+    threshold_px: float, rival_cost_ratio: float,
 ) -> float:
-    """Largest rotation gap (deg) between R and a homography pose that explains the inliers as well.
+    """Largest rotation gap (deg) between R and a homography pose that explains the matches as well.
 
     On a planar scene the essential matrix has a competing solution. The inliers' homography is
-    decomposed; each of its poses whose epipolar geometry keeps at least ``min_support`` of the
-    inliers that (R, t) keeps is a rival, and the largest rotation gap to a rival is returned
-    (0 when the data rule every rival out).
+    decomposed; each of its poses whose MSAC cost is at most ``rival_cost_ratio`` times that of
+    (R, t) is a rival, and the largest rotation gap to a rival is returned (0 when the data rule
+    every rival out, as off-plane structure does).
     """
     poses = homography_poses(points0, points1, K, 2.0 * threshold_px)
     if not poses:
         return 0.0
-    reference = int((sampson_error_px(points0, points1, K, R, t) <= threshold_px).sum())
+    reference = msac_cost(sampson_error_px(points0, points1, K, R, t), threshold_px)
+    limit = rival_cost_ratio * reference + 1e-9 * len(points0)
     gaps = [rotation_angle_deg(Rh @ R.T) for Rh, th in poses
-            if (sampson_error_px(points0, points1, K, Rh, th) <= threshold_px).sum() >= min_support * reference]
+            if msac_cost(sampson_error_px(points0, points1, K, Rh, th), threshold_px) <= limit]
     return max(gaps, default=0.0)
 
 

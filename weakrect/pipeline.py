@@ -178,7 +178,7 @@ def _process_pair(task: UnitTask, i: int, j: int, images, feats, timings) -> tup
         return None, filters.ESTIMATION_FAILED
     inl = pose.inlier_mask
     parallax = float(np.median(geometry.rotation_removed_parallax_px(p0[inl], p1[inl], K, pose.R))) if inl.any() else 0.0
-    ambiguity = geometry.planar_ambiguity_deg(p0[inl], p1[inl], K, pose.R, pose.t, cfg.pose.max_error_px, cfg.filter.rival_support)
+    ambiguity = geometry.planar_ambiguity_deg(p0[inl], p1[inl], K, pose.R, pose.t, cfg.pose.max_error_px, cfg.filter.rival_cost_ratio)
     timings["pose"] += time.perf_counter() - t0
     reason = filters.pose_rejection(len(m), pose.num_inliers, ambiguity, parallax, cfg.filter)
     if reason:

@@ -1,0 +1,94 @@
+import numpy as np
+import pytest
+
+from weakrect import geometry
+from weakrect.sampling import SamplingConfig, candidate_pairs, key_frame_indices, work_units
+
+
+def random_rotation(rng, max_deg):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return geometry.so3_exp(axis * np.radians(rng.uniform(0, max_deg)))
+
+
+def test_half_rotation_identity():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        R = random_rotation(rng, 170)
+        R0, R1 = geometry.rectifying_rotations(R)
+        np.testing.assert_allclose(R1 @ R @ R0.T, np.eye(3), atol=1e-12)
+        # each half carries half the angle, and R0 = R1.T
+        assert geometry.rotation_angle_deg(R0) == pytest.approx(geometry.rotation_angle_deg(R) / 2, abs=1e-9)
+        np.testing.assert_allclose(R0, R1.T, atol=1e-12)
+
+
+def test_rotation_angle_small():
+    R = geometry.so3_exp([0, np.radians(0.01), 0])
+    assert geometry.rotation_angle_deg(R) == pytest.approx(0.01, rel=1e-6)
+
+
+def _two_view(rng, n=300):
+    K = np.array([[500.0, 0, 319.5], [0, 510.0, 239.5], [0, 0, 1]])
+    X0 = rng.uniform([-2, -1.5, 2], [2, 1.5, 6], (n, 3))
+    R = random_rotation(rng, 5)
+    t = np.array([0.1, -0.02, 0.03])
+    X1 = X0 @ R.T + t
+    p0 = X0 @ K.T
+    p1 = X1 @ K.T
+    return K, R, t, p0[:, :2] / p0[:, 2:], p1[:, :2] / p1[:, 2:], X0
+
+
+def test_sampson_zero_on_exact_geometry_and_parallax():
+    rng = np.random.default_rng(1)
+    K, R, t, p0, p1, X0 = _two_view(rng)
+    assert geometry.sampson_error_px(p0, p1, K, R, t / np.linalg.norm(t)).max() < 1e-8
+    # with the rotation removed, the flow left is the translational flow: zero for t = 0
+    q1 = (X0 @ R.T) @ K.T
+    q1 = q1[:, :2] / q1[:, 2:]
+    assert geometry.rotation_removed_parallax_px(p0, q1, K, R).max() < 1e-8
+    assert np.median(geometry.rotation_removed_parallax_px(p0, p1, K, R)) > 3
+
+
+def test_estimate_pose_recovers_rotation_with_outliers():
+    rng = np.random.default_rng(2)
+    K, R, t, p0, p1, _ = _two_view(rng, 400)
+    p0 = p0 + rng.normal(0, 0.3, p0.shape)
+    p1 = p1 + rng.normal(0, 0.3, p1.shape)
+    p1[:80] = rng.uniform([0, 0], [640, 480], (80, 2))  # 20% outliers
+    est = geometry.estimate_pose(p0, p1, K, (640, 480), geometry.PoseConfig(), seed=3)
+    assert est is not None
+    assert geometry.rotation_angle_deg(est.R.T @ R) < 0.05
+    assert np.degrees(np.arccos(est.t @ t / np.linalg.norm(t))) < 2.0
+    assert est.inlier_mask[:80].sum() < 8 and est.inlier_mask[80:].mean() > 0.9
+    again = geometry.estimate_pose(p0, p1, K, (640, 480), geometry.PoseConfig(), seed=3)
+    np.testing.assert_array_equal(again.R, est.R)
+
+
+def test_planar_scene_is_ambiguous_and_3d_scene_is_not():
+    rng = np.random.default_rng(4)
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    R = geometry.so3_exp(np.radians([1.0, 2.0, 0.5]))
+    t = np.array([0.2, 0.05, 0.0])
+    def project(X):
+        x = X @ K.T
+        return x[:, :2] / x[:, 2:]
+    plane = np.column_stack([rng.uniform(-1.5, 1.5, 400), rng.uniform(-1, 1, 400), np.full(400, 3.0)])
+    plane[:, 2] += 0.3 * plane[:, 0]  # a slanted wall
+    p0, p1 = project(plane), project(plane @ R.T + t)
+    est = geometry.estimate_pose(p0, p1, K, (640, 480), geometry.PoseConfig())
+    assert geometry.planar_ambiguity_deg(p0, p1, K, est.R, est.t, 1.0, 1.5) > 1.0  # a rival pose as good as the true one
+    box = rng.uniform([-1.5, -1, 1.5], [1.5, 1, 5], (400, 3))
+    q0, q1 = project(box), project(box @ R.T + t)
+    est = geometry.estimate_pose(q0, q1, K, (640, 480), geometry.PoseConfig())
+    assert geometry.planar_ambiguity_deg(q0, q1, K, est.R, est.t, 1.0, 1.5) == 0.0
+
+
+def test_key_frames_pairs_and_units():
+    assert key_frame_indices(25, 10) == [0, 10, 20]
+    assert candidate_pairs(4, 2) == [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3)]
+    units = work_units("s", 40, SamplingConfig(k=10, unit_size=16))
+    assert [(u.start, u.stop) for u in units] == [(0, 16), (16, 32), (32, 40)]
+    all_pairs = [p for u in units for p in u.pairs]
+    assert all_pairs == candidate_pairs(40, 10)
+    assert units[0].keys == list(range(0, 26))
+    assert work_units("s", 1, SamplingConfig()) == []

@@ -1,0 +1,61 @@
+import cv2
+import numpy as np
+
+from weakrect import matching, synthetic
+
+
+def _render_pair(width, height):
+    scene = synthetic.make_scene(2)
+    poses = synthetic.handheld_trajectory(20, seed=2)
+    K = synthetic.default_intrinsics(width, height)
+    a, depth = synthetic.render_frame(scene, poses[0], K, width, height)
+    b, _ = synthetic.render_frame(scene, poses[10], K, width, height)
+    R, t = synthetic.relative_pose(poses[0], poses[10])
+    return K, a, b, depth, R, t
+
+
+def _true_error_px(K, depth, R, t, p0, p1):
+    z = depth[np.clip(np.round(p0[:, 1]).astype(int), 0, depth.shape[0] - 1), np.clip(np.round(p0[:, 0]).astype(int), 0, depth.shape[1] - 1)]
+    X = (np.linalg.inv(K) @ np.column_stack([p0, np.ones(len(p0))]).T) * z
+    x1 = K @ (R @ X + t[:, None])
+    return np.linalg.norm(x1[:2].T / x1[2][:, None] - p1, axis=1)
+
+
+def test_ratio_test_equals_brute_force_knn():
+    K, a, b, *_ = _render_pair(320, 240)
+    cfg = matching.MatchingConfig(max_keypoints=500)
+    f0 = matching.extract_features(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cfg)
+    f1 = matching.extract_features(cv2.cvtColor(b, cv2.COLOR_RGB2GRAY), cfg)
+    ours = matching.ratio_test_matches(f0, f1, 0.8)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(f0.descriptors, f1.descriptors, k=2)
+    theirs = {(m.queryIdx, m.trainIdx) for m, n in knn if m.distance < 0.8 * n.distance}
+    got = {tuple(x) for x in ours}
+    # float rounding may flip a borderline match or two
+    assert len(got ^ theirs) <= max(2, 0.01 * len(theirs))
+    assert len(got) > 100
+
+
+def test_gms_on_non_square_images_keeps_correct_matches():
+    """GMS takes (width, height); on a portrait frame a swapped size would mis-grid the keypoints."""
+    for width, height in ((480, 640), (640, 360)):
+        K, a, b, depth, R, t = _render_pair(width, height)
+        cfg = matching.MatchingConfig()
+        f0 = matching.extract_features(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cfg)
+        f1 = matching.extract_features(cv2.cvtColor(b, cv2.COLOR_RGB2GRAY), cfg)
+        assert f0.image_size == (width, height)
+        raw = matching.ratio_test_matches(f0, f1, cfg.ratio)
+        kept = matching.gms_filter(f0, f1, raw, cfg)
+        err_raw = _true_error_px(K, depth, R, t, f0.points[raw[:, 0]], f1.points[raw[:, 1]])
+        err = _true_error_px(K, depth, R, t, f0.points[kept[:, 0]], f1.points[kept[:, 1]])
+        correct_raw = (err_raw < 2).sum()
+        assert len(kept) > 0.8 * correct_raw  # GMS keeps most of the correct matches
+        assert (err < 2).mean() > 0.97  # and what it keeps is right
+        # features everywhere in the frame survive: the grid spans the whole (width, height)
+        pts = f0.points[kept[:, 0]]
+        assert pts[:, 0].max() > 0.8 * width and pts[:, 1].max() > 0.8 * height
+
+
+def test_features_empty_image():
+    f = matching.extract_features(np.full((100, 120), 128, np.uint8), matching.MatchingConfig())
+    assert len(f) == 0 and f.image_size == (120, 100)
+    assert matching.match_pair(f, f, matching.MatchingConfig()).shape == (0, 2)
