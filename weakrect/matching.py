@@ -17,7 +17,7 @@ from .config import require
 class MatchingConfig:
     """Matching stage settings."""
 
-    max_keypoints: int = 2048  # strongest SIFT keypoints kept per frame (0 = all)
+    max_keypoints: int = 4096  # strongest SIFT keypoints kept per frame (0 = all)
     contrast_threshold: float = 0.04  # OpenCV's SIFT default
     ratio: float = 0.8  # Lowe's 2-NN ratio test on descriptor distances
     gms: bool = True
