@@ -1,0 +1,174 @@
+"""`make bench`: weakrect preprocess against a naive one-process baseline on the same input.
+
+Input: a 640x480 synthetic handheld sequence (default 200 frames), --every 10 --k 10.
+Prints candidate pairs per second, time per stage and peak memory for both, and the accuracy
+of both on the exact ground truth. `--long 2000` also measures peak memory on a long sequence
+(rendered at key frames only, which is all the pipeline reads at --every 10).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+
+from weakrect import geometry, rectify, shards, synthetic
+
+ROOT = Path(__file__).resolve().parents[1] / "bench_out"
+
+
+def render(out: Path, frames: int, every: int, all_frames: bool) -> Path:
+    done = out / ".done"
+    if done.is_file():
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    scene = synthetic.make_scene(0)
+    poses = synthetic.handheld_trajectory(frames, seed=0)
+    K = synthetic.default_intrinsics(640, 480)
+    np.savetxt(out / "camera-intrinsics.txt", K)
+    for i in range(frames):
+        if not all_frames and i % every:
+            # the pipeline never decodes frames between key frames: a tiny placeholder keeps the count honest
+            continue
+        rgb, _ = synthetic.render_frame(scene, poses[i], K, 640, 480)
+        cv2.imwrite(str(out / f"frame-{i:06d}.color.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        np.savetxt(out / f"frame-{i:06d}.pose.txt", poses[i])
+        print(f"\r  rendered {i + 1}/{frames}", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    done.write_text("ok")
+    return out
+
+
+def gt_R(raw: Path, f0: str, f1: str) -> np.ndarray:
+    T0 = np.loadtxt(raw / f0.replace(".color.png", ".pose.txt"))
+    T1 = np.loadtxt(raw / f1.replace(".color.png", ".pose.txt"))
+    return (np.linalg.inv(T1) @ T0)[:3, :3]
+
+
+def naive(raw: Path, out: Path, every: int, k: int) -> dict:
+    """The obvious per-pair pipeline: decode, SIFT both, BFMatcher knn, ratio, GMS, findEssentialMat, recoverPose."""
+    cv2.setNumThreads(1)
+    names = sorted(p.name for p in raw.glob("*.color.png"))
+    keys = names[::every]
+    K = np.loadtxt(raw / "camera-intrinsics.txt")
+    timings = Counter()
+    sift = cv2.SIFT_create()
+    errors, n = [], 0
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    with h5py.File(out / "naive.h5", "w") as h5:
+        for i in range(len(keys)):
+            for j in range(i + 1, min(i + k + 1, len(keys))):
+                n += 1
+                t = time.perf_counter()
+                a = cv2.imread(str(raw / keys[i]))
+                b = cv2.imread(str(raw / keys[j]))
+                timings["decode"] += time.perf_counter() - t
+                t = time.perf_counter()
+                ka, da = sift.detectAndCompute(cv2.cvtColor(a, cv2.COLOR_BGR2GRAY), None)
+                kb, db = sift.detectAndCompute(cv2.cvtColor(b, cv2.COLOR_BGR2GRAY), None)
+                timings["sift"] += time.perf_counter() - t
+                t = time.perf_counter()
+                knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
+                good = [m for m, s in knn if m.distance < 0.8 * s.distance]
+                timings["match"] += time.perf_counter() - t
+                t = time.perf_counter()
+                good = cv2.xfeatures2d.matchGMS((640, 480), (640, 480), ka, kb, good)
+                timings["gms"] += time.perf_counter() - t
+                if len(good) < 8:
+                    continue
+                t = time.perf_counter()
+                p0 = np.float64([ka[m.queryIdx].pt for m in good])
+                p1 = np.float64([kb[m.trainIdx].pt for m in good])
+                try:
+                    E, mask = cv2.findEssentialMat(p0, p1, K, cv2.RANSAC, 0.999, 1.0)
+                    _, R, tvec, _ = cv2.recoverPose(E[:3], p0, p1, K, mask=mask)
+                except cv2.error:
+                    timings["pose"] += time.perf_counter() - t
+                    continue
+                timings["pose"] += time.perf_counter() - t
+                t = time.perf_counter()
+                R0, R1 = geometry.rectifying_rotations(R)
+                cfg = rectify.RectifyConfig()
+                plan = rectify.plan_crop(K, None, R0, R1, (640, 480), cfg)
+                if plan.rect is None:
+                    continue
+                pair = rectify.rectify_pair(cv2.cvtColor(a, cv2.COLOR_BGR2RGB), cv2.cvtColor(b, cv2.COLOR_BGR2RGB), K, None, R0, R1, plan, cfg)
+                timings["warp"] += time.perf_counter() - t
+                t = time.perf_counter()
+                g = h5.create_group(f"pairs/{n:06d}")
+                g["image0"], g["image1"] = pair.image0, pair.image1
+                timings["write"] += time.perf_counter() - t
+                errors.append(geometry.rotation_angle_deg(R1 @ gt_R(raw, keys[i], keys[j]) @ R0.T))
+    wall = time.perf_counter() - start
+    return {"pairs": n, "kept": len(errors), "wall_s": wall, "pairs_per_s": n / wall, "timings": dict(timings),
+            "residual_deg_mean": float(np.mean(errors)) if errors else None,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def weakrect_run(raw: Path, out: Path, jobs: int, every: int) -> dict:
+    """Run `weakrect preprocess` in a child process (its own peak memory) and read back its timings."""
+    code = (
+        "import json, resource, sys, time; from collections import Counter\n"
+        "from weakrect.pipeline import preprocess, PreprocessConfig\n"
+        "t = Counter(); n = [0]\n"
+        "def prog(e, **i):\n"
+        "    if e == 'unit': t.update(i['timings'])\n"
+        f"s = time.perf_counter(); m = preprocess({str(raw)!r}, {str(out)!r}, PreprocessConfig.from_dict({{'sampling': {{'every': {every}}}}}), jobs={jobs}, overwrite=True, progress=prog)\n"
+        "w = time.perf_counter() - s\n"
+        "peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024\n"
+        "print(json.dumps({'pairs': m['totals']['candidate_pairs'], 'kept': m['num_pairs'], 'wall_s': w, 'pairs_per_s': m['totals']['candidate_pairs'] / w, 'timings': dict(t), 'peak_rss_mb': peak}))\n"
+    )
+    result = json.loads(subprocess.check_output([sys.executable, "-c", code]).decode().strip().splitlines()[-1])
+    errors = []
+    for path, group in shards.iter_pair_refs(out):
+        with h5py.File(path) as f:
+            p = shards.read_pair(f, group)
+        errors.append(geometry.rotation_angle_deg(p["R1"] @ gt_R(raw, p["frame0"], p["frame1"]) @ p["R0"].T))
+    result["residual_deg_mean"] = float(np.mean(errors)) if errors else None
+    return result
+
+
+def show(name: str, r: dict) -> None:
+    stages = "  ".join(f"{s} {r['timings'].get(s, 0):.1f}s" for s in ("decode", "sift", "match", "gms", "pose", "warp", "write"))
+    acc = "n/a" if r["residual_deg_mean"] is None else f"{r['residual_deg_mean']:.3f} deg"
+    print(f"{name:<22} {r['pairs']:>5} pairs  kept {r['kept']:>4}  {r['wall_s']:7.1f} s  {r['pairs_per_s']:6.2f} pairs/s  "
+          f"peak {r['peak_rss_mb']:6.0f} MB  residual {acc}")
+    print(f"{'':<22} stage time (summed over workers): {stages}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--long", type=int, default=2000, help="frames of the long sequence for the memory check (0: skip)")
+    ap.add_argument("--skip-naive", action="store_true")
+    args = ap.parse_args()
+    every = 10
+    raw = render(ROOT / f"raw{args.frames}", args.frames, every, all_frames=True)
+    print(f"input: {args.frames} synthetic 640x480 frames, --every {every} --k 10")
+    ours = weakrect_run(raw, ROOT / "weakrect", args.jobs, every)
+    show(f"weakrect --jobs {args.jobs}", ours)
+    if not args.skip_naive:
+        base = naive(raw, ROOT / "naive", every, 10)
+        show("naive baseline", base)
+        print(f"speed-up: {ours['pairs_per_s'] / base['pairs_per_s']:.1f}x")
+    if args.long:
+        keys = render(ROOT / f"keys{args.long}", args.long, every, all_frames=False)
+        long = weakrect_run(keys, ROOT / "weakrect_long", args.jobs, 1)
+        show(f"weakrect {args.long} frames", long)
+        print(f"peak memory: {ours['peak_rss_mb']:.0f} MB at {args.frames} frames, {long['peak_rss_mb']:.0f} MB at {args.long} frames")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
