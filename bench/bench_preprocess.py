@@ -37,7 +37,6 @@ def render(out: Path, frames: int, every: int, all_frames: bool) -> Path:
     np.savetxt(out / "camera-intrinsics.txt", K)
     for i in range(frames):
         if not all_frames and i % every:
-            # the pipeline never decodes frames between key frames: a tiny placeholder keeps the count honest
             continue
         rgb, _ = synthetic.render_frame(scene, poses[i], K, 640, 480)
         cv2.imwrite(str(out / f"frame-{i:06d}.color.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
@@ -154,12 +153,14 @@ def main() -> int:
     ap.add_argument("--skip-naive", action="store_true")
     args = ap.parse_args()
     every = 10
-    raw = render(ROOT / f"raw{args.frames}", args.frames, every, all_frames=True)
-    print(f"input: {args.frames} synthetic 640x480 frames, --every {every} --k 10")
-    ours = weakrect_run(raw, ROOT / "weakrect", args.jobs, every)
+    # Both pipelines read only the key frames, so only those are rendered; both then run at
+    # --every 1 on them, which is the same work as --every 10 on the full sequence.
+    raw = render(ROOT / f"keys{args.frames}", args.frames, every, all_frames=False)
+    print(f"input: key frames of a {args.frames}-frame synthetic 640x480 sequence, --every {every} --k 10")
+    ours = weakrect_run(raw, ROOT / "weakrect", args.jobs, 1)
     show(f"weakrect --jobs {args.jobs}", ours)
     if not args.skip_naive:
-        base = naive(raw, ROOT / "naive", every, 10)
+        base = naive(raw, ROOT / "naive", 1, 10)
         show("naive baseline", base)
         print(f"speed-up: {ours['pairs_per_s'] / base['pairs_per_s']:.1f}x")
     if args.long:

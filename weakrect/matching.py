@@ -64,6 +64,29 @@ class Features:
         return self._keypoints
 
 
+def save_features(path, features: Features) -> None:
+    """Write features to an .npz atomically (descriptors as uint8 when they are whole bytes, as SIFT's are)."""
+    import os
+    from pathlib import Path
+
+    path = Path(path)
+    d = features.descriptors
+    exact = d.size == 0 or (d.min() >= 0 and d.max() <= 255 and np.array_equal(d, np.round(d)))
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, points=features.points, descriptors=d.astype(np.uint8) if exact else d, sizes=features.sizes,
+                 angles=features.angles, responses=features.responses, image_size=np.array(features.image_size))
+    os.replace(tmp, path)
+
+
+def load_features(path) -> Features:
+    """Read features written by save_features (identical to the extracted ones)."""
+    with np.load(path) as z:
+        w, h = (int(v) for v in z["image_size"])
+        return Features(points=z["points"], descriptors=z["descriptors"].astype(np.float32), sizes=z["sizes"],
+                        angles=z["angles"], responses=z["responses"], image_size=(w, h))
+
+
 _SIFT_CACHE: dict[tuple, "cv2.SIFT"] = {}
 
 
@@ -91,19 +114,22 @@ def extract_features(gray: np.ndarray, config: MatchingConfig) -> Features:
 def ratio_test_matches(f0: Features, f1: Features, ratio: float) -> np.ndarray:
     """Indices (M, 2) of matches passing the 2-NN ratio test, nearest neighbours by one matrix product.
 
-    Squared distances ``|a|^2 + |b|^2 - 2 a.b`` for all pairs at once; a match is kept when its
-    nearest distance is below ``ratio`` times the second nearest (Lowe's test on distances).
+    Squared distances are ``|a|^2 + |b|^2 - 2 a.b``; per row only ``|b|^2 - 2 a.b`` decides the
+    order, so the two nearest are found on that (two argmin passes, cheaper than a partition) and
+    ``|a|^2`` is added to those two alone. A match is kept when its nearest distance is below
+    ``ratio`` times the second nearest (Lowe's test on distances).
     """
     if len(f0) == 0 or len(f1) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    d2 = f0.sq_norms[:, None] + f1.sq_norms[None, :] - 2.0 * (f0.descriptors @ f1.descriptors.T)
-    np.maximum(d2, 0.0, out=d2)
-    two = np.argpartition(d2, 1, axis=1)[:, :2]
+    scores = f0.descriptors @ f1.descriptors.T
+    scores *= -2.0
+    scores += f1.sq_norms[None, :]
     rows = np.arange(len(f0))
-    da, db = d2[rows, two[:, 0]], d2[rows, two[:, 1]]
-    nearest = np.where(da <= db, two[:, 0], two[:, 1])
-    best, second = np.minimum(da, db), np.maximum(da, db)
-    keep = best < (ratio * ratio) * second
+    nearest = np.argmin(scores, axis=1)
+    best = scores[rows, nearest] + f0.sq_norms
+    scores[rows, nearest] = np.inf
+    second = scores[rows, np.argmin(scores, axis=1)] + f0.sq_norms
+    keep = np.maximum(best, 0.0) < (ratio * ratio) * np.maximum(second, 0.0)
     return np.column_stack([rows[keep], nearest[keep]]).astype(np.int64)
 
 

@@ -91,6 +91,7 @@ class UnitTask:
     shard_path: str
     shard_rel: str
     fingerprint: str
+    feature_cache: str | None = None  # folder shared by the units of a sequence (SIFT once per key frame)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -123,7 +124,7 @@ def run_unit(task: UnitTask) -> dict[str, Any]:
             corrupt.append(task.key_names[key])
             continue
         t0 = time.perf_counter()
-        feats[key] = matching.extract_features(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), cfg.matching)
+        feats[key] = _features(task, key, image)
         timings["sift"] += time.perf_counter() - t0
 
     records: list[shards.PairRecord] = []
@@ -152,6 +153,23 @@ def run_unit(task: UnitTask) -> dict[str, Any]:
     shards.write_shard(task.shard_path, records, stats)
     timings["write"] += time.perf_counter() - t0
     return {**stats, "shard": task.shard_rel, "timings": dict(timings), "reused": False}
+
+
+def _features(task: UnitTask, key: int, image: np.ndarray) -> matching.Features:
+    """SIFT of a key frame, computed once and shared through the cache by the units that need it."""
+    path = None
+    if task.feature_cache:
+        path = Path(task.feature_cache) / f"{key:07d}.npz"
+        if path.is_file():
+            try:
+                return matching.load_features(path)
+            except (OSError, ValueError, KeyError):
+                pass  # a damaged cache entry is recomputed
+    features = matching.extract_features(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), task.config.matching)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        matching.save_features(path, features)
+    return features
 
 
 def _process_pair(task: UnitTask, i: int, j: int, images, feats, timings) -> tuple[shards.PairRecord | None, str | None]:
@@ -381,7 +399,8 @@ def preprocess(
                     continue
                 path.unlink()
             tasks.append(UnitTask(unit, plan.key_names, [str(p) for p in plan.key_paths], plan.image_size or (0, 0),
-                                  plan.sequence.K, plan.sequence.distortion, config, str(path), rel, fp))
+                                  plan.sequence.K, plan.sequence.distortion, config, str(path), rel, fp,
+                                  str(out / WORK_DIR / "features" / _safe_name(name))))
     for w in warnings:
         log.warning(w)
     total_pairs = sum(len(t.unit.pairs) for t in tasks) + sum(r["candidate_pairs"] for r in reused)
@@ -397,6 +416,7 @@ def preprocess(
 
     manifest = _manifest(out, plans, results, seq_units, config, fp, identity, intrinsics, distortion, jobs, backend)
     shards.write_manifest(out, manifest)
+    shutil.rmtree(out / WORK_DIR, ignore_errors=True)  # caches of a finished run (features, video key frames)
     progress("done", manifest=manifest)
     return manifest
 
