@@ -414,7 +414,8 @@ def preprocess(
         results.append(result)
         progress("unit", **result)
 
-    manifest = _manifest(out, plans, results, seq_units, config, fp, identity, intrinsics, distortion, jobs, backend)
+    manifest = _manifest(out, plans, results, seq_units, config, fp, identity, intrinsics, distortion, jobs, backend,
+                         scheduler, overwrite, input_path)
     shards.write_manifest(out, manifest)
     shutil.rmtree(out / WORK_DIR, ignore_errors=True)  # caches of a finished run (features, video key frames)
     progress("done", manifest=manifest)
@@ -444,7 +445,8 @@ def _run_tasks(tasks: list[UnitTask], jobs: int, backend: str, scheduler: str | 
             joblib.delayed(run_unit)(t) for t in tasks)
 
 
-def _manifest(out, plans, results, seq_units, config, fp, identity, intrinsics, distortion, jobs, backend) -> dict[str, Any]:
+def _manifest(out, plans, results, seq_units, config, fp, identity, intrinsics, distortion, jobs, backend,
+              scheduler, overwrite, input_path) -> dict[str, Any]:
     by_shard = {r["shard"]: r for r in results}
     sequences, shard_list = [], []
     totals = Counter()
@@ -483,10 +485,11 @@ def _manifest(out, plans, results, seq_units, config, fp, identity, intrinsics, 
         "fingerprint": fp,
         "num_pairs": int(totals["kept_pairs"]),
         "config": to_dict(config),
+        "input": str(Path(input_path).resolve()),
         "options": {
             "intrinsics": None if intrinsics is None else np.asarray(intrinsics).tolist(),
             "distortion": None if distortion is None else np.asarray(distortion).tolist(),
-            "jobs": jobs, "backend": backend,
+            "jobs": jobs, "backend": backend, "scheduler": scheduler, "overwrite": overwrite,
         },
         "shards": shard_list,
         "sequences": sequences,
