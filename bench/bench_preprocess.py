@@ -30,18 +30,8 @@ def render(out: Path, frames: int, every: int, all_frames: bool) -> Path:
     done = out / ".done"
     if done.is_file():
         return out
-    out.mkdir(parents=True, exist_ok=True)
-    scene = synthetic.make_scene(0)
-    poses = synthetic.handheld_trajectory(frames, seed=0)
-    K = synthetic.default_intrinsics(640, 480)
-    np.savetxt(out / "camera-intrinsics.txt", K)
-    for i in range(frames):
-        if not all_frames and i % every:
-            continue
-        rgb, _ = synthetic.render_frame(scene, poses[i], K, 640, 480)
-        cv2.imwrite(str(out / f"frame-{i:06d}.color.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        np.savetxt(out / f"frame-{i:06d}.pose.txt", poses[i])
-        print(f"\r  rendered {i + 1}/{frames}", end="", file=sys.stderr, flush=True)
+    synthetic.render_sequence(out, num_frames=frames, every=1 if all_frames else every,
+                              progress=lambda i, n: print(f"\r  rendered frame {i + 1}/{n}", end="", file=sys.stderr, flush=True))
     print(file=sys.stderr)
     done.write_text("ok")
     return out
@@ -49,7 +39,7 @@ def render(out: Path, frames: int, every: int, all_frames: bool) -> Path:
 
 def gt_R(raw: Path, f0: str, f1: str) -> np.ndarray:
     T0 = np.loadtxt(raw / f0.replace(".color.png", ".pose.txt"))
-    T1 = np.loadtxt(raw / f1.replace(".color.png", ".pose.txt"))
+    T1 = np.loadtxt(raw / f1.replace(".color.png", ".pose.txt"))  # written by render_sequence
     return (np.linalg.inv(T1) @ T0)[:3, :3]
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -20,17 +19,8 @@ def render_key_frames(out: Path, num_frames: int, every: int, width: int = 640, 
     A preprocess run with ``--every 1`` on the result sees exactly the key frames a run with
     ``--every N`` would see on the full sequence, at a fraction of the rendering time.
     """
-    out.mkdir(parents=True, exist_ok=True)
-    scene = synthetic.make_scene(seed)
-    poses = synthetic.handheld_trajectory(num_frames, seed=seed)
-    K = synthetic.default_intrinsics(width, height)
-    for i in range(0, num_frames, every):
-        rgb, depth = synthetic.render_frame(scene, poses[i], K, width, height)
-        cv2.imwrite(str(out / f"frame-{i:06d}.color.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        cv2.imwrite(str(out / f"frame-{i:06d}.depth.png"), np.round(depth * 1000).astype(np.uint16))
-        np.savetxt(out / f"frame-{i:06d}.pose.txt", poses[i], fmt="%.12e")
-    np.savetxt(out / "camera-intrinsics.txt", K, fmt="%.12e")
-    return {"K": K, "poses": poses, "dir": out}
+    info = synthetic.render_sequence(out, num_frames=num_frames, width=width, height=height, seed=seed, every=every)
+    return {"K": info["K"], "poses": info["poses"], "dir": out}
 
 
 @pytest.fixture(scope="session")

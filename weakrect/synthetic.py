@@ -25,7 +25,7 @@ floor, against the walls or free-standing.  Every trajectory from
 :func:`handheld_trajectory` keeps the camera centre inside the box
 ``CAMERA_REGION_MIN`` .. ``CAMERA_REGION_MAX`` (around 1.4 m height in the
 middle of the room); every furniture box keeps a horizontal distance of at
-least ``CAMERA_CLEARANCE`` (1.05 m) from that box, whatever the scene seed,
+least ``CAMERA_CLEARANCE`` (1 m) from that box, whatever the scene seed,
 and the walls are more than 2.5 m away from it.
 
 Rendering
@@ -37,8 +37,9 @@ planks / posters / blobs / lines ...) with baked view-independent
 Per sub-pixel ray the nearest hit is found analytically (room planes + slab
 test per box), the texture is sampled with trilinear mip-mapping (exact float
 bilinear interpolation, no fixed-point coordinate rounding, mip level from the
-analytic pixel footprint) and ``S x S`` sub-pixel samples at the exact
-sub-pixel positions are box-averaged.
+analytic footprint of one sub-pixel sample) and ``S x S`` sub-pixel samples at
+the exact sub-pixel positions are box-averaged.  Depth is the exact z-depth
+of the ray through each pixel centre (not averaged across edges).
 
 Command line::
 
@@ -73,6 +74,7 @@ __all__ = [
     "CAMERA_REGION_MAX",
     "CAMERA_CLEARANCE",
     "TEXELS_PER_METRE",
+    "main",
 ]
 
 # ----------------------------------------------------------------------------
@@ -84,7 +86,7 @@ ROOM_MAX = np.array([6.0, 7.0, 3.0])
 CAMERA_REGION_MIN = np.array([2.5, 2.8, 1.26])
 CAMERA_REGION_MAX = np.array([3.5, 4.2, 1.54])
 #: Minimum horizontal distance (m) between any furniture box and the camera region.
-CAMERA_CLEARANCE = 1.05
+CAMERA_CLEARANCE = 1.0
 #: Texture resolution at mip level 0 (texels per metre: 2 per cm).
 TEXELS_PER_METRE = 200.0
 #: Number of mip levels stored per face (level l has 2**-l resolution).
@@ -235,11 +237,19 @@ def _rand_colour(rng, sat=(0.3, 0.9), val=(0.3, 0.95)):
 
 
 def _to_u8(img: np.ndarray) -> np.ndarray:
-    return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    out = img * np.float32(255.0)
+    out += np.float32(0.5)
+    np.clip(out, 0, 255, out=out)
+    return out.astype(np.uint8)
 
 
 def _col255(c) -> tuple:
-    return tuple(int(np.clip(x * 255.0, 0, 255)) for x in c)
+    return tuple(int(min(255.0, max(0.0, float(x) * 255.0))) for x in c)
+
+
+def _rand_col255(rng, sat=(0.3, 0.9), val=(0.3, 0.95)) -> tuple:
+    """Random colour as a cv2 drawing tuple (0..255)."""
+    return _col255(_hsv(rng.random(), rng.uniform(*sat), rng.uniform(*val)))
 
 
 def _scatter_marks(rng, img8: np.ndarray, dens: float, count: int, max_size_m: float = 0.05):
@@ -248,7 +258,7 @@ def _scatter_marks(rng, img8: np.ndarray, dens: float, count: int, max_size_m: f
     for _ in range(count):
         kind = rng.integers(0, 4)
         x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
-        col = _col255(_rand_colour(rng, sat=(0.0, 1.0), val=(0.05, 1.0)))
+        col = _rand_col255(rng, sat=(0.0, 1.0), val=(0.05, 1.0))
         r = max(1, int(rng.uniform(0.004, max_size_m) * dens))
         if kind == 0:
             ax2 = max(1, int(r * rng.uniform(0.3, 1.0)))
@@ -275,7 +285,7 @@ def _poster(rng, ph: int, pw: int, dens: float) -> np.ndarray:
     area = ph * pw / dens ** 2
     for _ in range(int(rng.integers(4, 12) + 40 * area)):
         kind = rng.integers(0, 4)
-        col = _col255(_rand_colour(rng, sat=(0.0, 1.0), val=(0.0, 1.0)))
+        col = _rand_col255(rng, sat=(0.0, 1.0), val=(0.0, 1.0))
         x, y = int(rng.integers(0, pw)), int(rng.integers(0, ph))
         s = int(rng.uniform(0.01, 0.15) * dens) + 1
         if kind == 0:
@@ -293,7 +303,7 @@ def _poster(rng, ph: int, pw: int, dens: float) -> np.ndarray:
     for _ in range(int(rng.integers(0, 6))):
         y = int(rng.integers(0, ph))
         x = int(rng.integers(0, pw))
-        col = _col255(_rand_colour(rng, sat=(0, 0.5), val=(0.0, 0.3)))
+        col = _rand_col255(rng, sat=(0, 0.5), val=(0.0, 0.3))
         th = int(rng.integers(2, 5))
         while x < pw:
             L = int(rng.integers(3, 14))
@@ -301,7 +311,7 @@ def _poster(rng, ph: int, pw: int, dens: float) -> np.ndarray:
             x += L + int(rng.integers(3, 8))
             if rng.random() < 0.1:
                 break
-    cv2.rectangle(img8, (0, 0), (pw - 1, ph - 1), _col255(_rand_colour(rng, val=(0, 0.5))), 2)
+    cv2.rectangle(img8, (0, 0), (pw - 1, ph - 1), _rand_col255(rng, val=(0, 0.5)), 2)
     return img8
 
 
@@ -335,7 +345,7 @@ def _tex_plaster(rng, h, w, dens):
     for _ in range(int(rng.integers(2, 6))):
         p1 = (int(rng.integers(0, w)), int(rng.integers(0, h)))
         p2 = (int(rng.integers(0, w)), int(rng.integers(0, h)))
-        cv2.line(img8, p1, p2, _col255(_rand_colour(rng, val=(0.05, 0.6))), int(rng.integers(1, 3)), cv2.LINE_AA)
+        cv2.line(img8, p1, p2, _rand_col255(rng, val=(0.05, 0.6)), int(rng.integers(1, 3)), cv2.LINE_AA)
     return img8
 
 
@@ -428,7 +438,7 @@ def _tex_painted(rng, h, w, dens, colour):
             continue
         cv2.rectangle(img8, (x0, 4), (x1, h - 5), _col255(colour * 0.4), 2, cv2.LINE_AA)
         hx, hy = (x0 + x1) // 2, int(h * rng.uniform(0.3, 0.7))
-        cv2.rectangle(img8, (hx - 4, hy - 10), (hx + 4, hy + 10), _col255(_rand_colour(rng, sat=(0, 0.3))), -1, cv2.LINE_AA)
+        cv2.rectangle(img8, (hx - 4, hy - 10), (hx + 4, hy + 10), _rand_col255(rng, sat=(0, 0.3)), -1, cv2.LINE_AA)
     _scatter_marks(rng, img8, dens, int(h * w / dens ** 2 * 80) + 10)
     for _ in range(int(rng.integers(0, 3))):  # stickers / labels
         pw, ph = int(rng.uniform(0.08, 0.3) * dens), int(rng.uniform(0.06, 0.25) * dens)
@@ -480,70 +490,65 @@ _BOX_KINDS = {
 
 
 def _place_boxes(rng: np.random.Generator):
-    """6-8 boxes on the floor: one against each wall first (mostly tall
-    cabinets / shelves, so there is 3D structure in any viewing direction),
-    then free-standing pieces close to the camera's keep-out zone (1.05-1.6 m
-    from the camera region) or more wall pieces; non-overlapping (>= 5 cm
-    apart) and >= CAMERA_CLEARANCE (horizontally) from the camera region."""
-    n = int(rng.integers(6, 9))
+    """6-8 boxes standing on the floor: first one against each wall (mostly tall
+    cabinets / shelves), then 2-4 free-standing pieces, each beside a different
+    side of the camera's keep-out zone (CAMERA_CLEARANCE + 0-0.3 m from the
+    camera region), so there is near and far 3D structure in most viewing
+    directions.  Boxes are >= 5 cm apart and >= CAMERA_CLEARANCE
+    (horizontally) from the camera region."""
+    n_free = int(rng.integers(2, 5))
     kinds = list(_BOX_KINDS)
     tall_kinds = ["cabinet", "shelf"]
-    free_kinds = ["table", "crate", "desk", "sofa", "crate", "cabinet"]
+    free_kinds = ["table", "crate", "desk", "sofa", "crate", "cabinet", "shelf"]
     keep_lo = CAMERA_REGION_MIN[:2] - CAMERA_CLEARANCE
     keep_hi = CAMERA_REGION_MAX[:2] + CAMERA_CLEARANCE
     walls = [int(w) for w in rng.permutation(4)]
+    sides = [int(w) for w in rng.permutation(4)][:n_free]
+    plan = [("wall", w) for w in walls] + [("free", sd) for sd in sides]
     boxes, labels = [], []
-    tries = 0
-    while len(boxes) < n and tries < 5000:
-        tries += 1
-        first = len(boxes) < 4
-        free = (not first) and rng.random() < 0.7
-        if first:
-            pool = tall_kinds if rng.random() < 0.75 else kinds
-        else:
-            pool = free_kinds if free else kinds
-        kind = pool[int(rng.integers(0, len(pool)))]
-        (w0, w1), (d0, d1), (h0, h1) = _BOX_KINDS[kind]
-        bw, bd, bh = rng.uniform(w0, w1), rng.uniform(d0, d1), rng.uniform(h0, h1)
-        lo = np.zeros(3)
-        hi = np.zeros(3)
-        if free:
-            # next to one side of the keep-out rectangle, 0-0.55 m outside it
-            side = int(rng.integers(0, 4))
-            ax = side // 2                         # 0: beside in x, 1: beside in y
-            ext = np.array([bw, bd]) if rng.random() < 0.5 else np.array([bd, bw])
-            g = rng.uniform(0.0, 0.55)
-            if side % 2 == 0:
-                lo[ax] = keep_lo[ax] - g - ext[ax]
+    for where, which in plan:
+        for _ in range(200):
+            if where == "wall":
+                pool = tall_kinds if rng.random() < 0.75 else kinds
             else:
-                lo[ax] = keep_hi[ax] + g
-            o_ = 1 - ax
-            lo[o_] = rng.uniform(keep_lo[o_] - ext[o_], keep_hi[o_])
-            lo[:2] = np.clip(lo[:2], 0.1, ROOM_MAX[:2] - 0.1 - ext)
-            hi[:2] = lo[:2] + ext
-        else:
-            wall = walls[len(boxes)] if first else int(rng.integers(0, 4))  # 0: x=0, 1: x=max, 2: y=0, 3: y=max
-            gap = rng.uniform(0.0, 0.25) if rng.random() < 0.6 else 0.0
-            along = 1 if wall < 2 else 0          # axis running along the wall
-            across = 1 - along
-            s0 = rng.uniform(0.0, ROOM_MAX[along] - bw)
-            lo[along], hi[along] = s0, s0 + bw
-            if wall % 2 == 0:
-                lo[across], hi[across] = gap, gap + bd
+                pool = free_kinds
+            kind = pool[int(rng.integers(0, len(pool)))]
+            (w0, w1), (d0, d1), (h0, h1) = _BOX_KINDS[kind]
+            bw, bd, bh = rng.uniform(w0, w1), rng.uniform(d0, d1), rng.uniform(h0, h1)
+            lo = np.zeros(3)
+            hi = np.zeros(3)
+            if where == "free":
+                ax = which // 2                    # 0: beside the zone in x, 1: in y
+                ext = np.array([bd, bw]) if ax == 0 else np.array([bw, bd])
+                g = rng.uniform(0.0, 0.3)
+                if which % 2 == 0:
+                    lo[ax] = keep_lo[ax] - g - ext[ax]
+                else:
+                    lo[ax] = keep_hi[ax] + g
+                o_ = 1 - ax
+                lo[o_] = rng.uniform(keep_lo[o_] - 0.5 * ext[o_], keep_hi[o_] - 0.5 * ext[o_])
+                lo[:2] = np.clip(lo[:2], 0.1, ROOM_MAX[:2] - 0.1 - ext)
+                hi[:2] = lo[:2] + ext
             else:
-                hi[across] = ROOM_MAX[across] - gap
-                lo[across] = hi[across] - bd
-        lo[2], hi[2] = 0.0, bh
-        if np.all(lo[:2] < keep_hi) and np.all(keep_lo < hi[:2]):
-            continue   # too close to where the camera goes
-        ok = True
-        for b in boxes:  # keep 5 cm apart (no coplanar touching faces)
-            if np.all(lo[:2] < b[1][:2] + 0.05) and np.all(b[0][:2] < hi[:2] + 0.05):
-                ok = False
-                break
-        if ok:
+                wall = which                          # 0: x=0, 1: x=max, 2: y=0, 3: y=max
+                gap = rng.uniform(0.0, 0.25) if rng.random() < 0.6 else 0.0
+                along = 1 if wall < 2 else 0          # axis running along the wall
+                across = 1 - along
+                s0 = rng.uniform(0.0, ROOM_MAX[along] - bw)
+                lo[along], hi[along] = s0, s0 + bw
+                if wall % 2 == 0:
+                    lo[across], hi[across] = gap, gap + bd
+                else:
+                    hi[across] = ROOM_MAX[across] - gap
+                    lo[across] = hi[across] - bd
+            lo[2], hi[2] = 0.0, bh
+            if np.all(lo[:2] < keep_hi) and np.all(keep_lo < hi[:2]):
+                continue   # too close to where the camera goes
+            if any(np.all(lo[:2] < b[1][:2] + 0.05) and np.all(b[0][:2] < hi[:2] + 0.05) for b in boxes):
+                continue   # overlaps / touches another box
             boxes.append((lo, hi))
             labels.append(kind)
+            break
     return np.array([[lo, hi] for lo, hi in boxes], np.float64).reshape(-1, 2, 3), tuple(labels)
 
 
@@ -821,7 +826,7 @@ def handheld_trajectory(num_frames: int, seed: int = 0, rot_deg_per_frame: float
     (sum of incommensurate sinusoids with random phases, i.e. a bounded
     Lissajous-like curve) inside ``CAMERA_REGION_MIN .. CAMERA_REGION_MAX``
     (x 2.5-3.5, y 2.8-4.2, z 1.26-1.54 m), so it stays in the room for
-    any length and is always > 2.5 m from the walls and >= 1.05 m
+    any length and is always > 2.5 m from the walls and >= 1 m
     (horizontally) from the furniture of any scene.  Orientation: looking
     roughly horizontally (pitch about -8 +- 12 deg, roll within about
     +-2 deg) with a yaw that pans back and
@@ -838,6 +843,8 @@ def handheld_trajectory(num_frames: int, seed: int = 0, rot_deg_per_frame: float
     note that a longer trajectory is not an extension of a shorter one.
     """
     n = int(num_frames)
+    if rot_deg_per_frame < 0 or trans_m_per_frame < 0:
+        raise ValueError("rot_deg_per_frame and trans_m_per_frame must be >= 0")
     rng = np.random.default_rng([int(seed), 0x7A3C])
     d2r = np.pi / 180.0
 
@@ -899,6 +906,8 @@ def handheld_trajectory(num_frames: int, seed: int = 0, rot_deg_per_frame: float
 # Rendering
 # ----------------------------------------------------------------------------
 _F32 = np.float32
+#: Sub-pixel samples shaded per block (keeps temporaries in cache).
+_BLOCK_SAMPLES = 16384
 
 
 def _cast(scene: Scene, T_wc, K, us, vs):
@@ -918,12 +927,12 @@ def _cast(scene: Scene, T_wc, K, us, vs):
     if not np.allclose(K[2], [0.0, 0.0, 1.0]):
         raise ValueError("K's last row must be [0, 0, 1]")
     M = R @ np.linalg.inv(K)
-    Hs, Ws = vs.shape[0], us.shape[0]
-    us32 = us.astype(np.float64)
-    vs32 = vs.astype(np.float64)
+    us64 = np.asarray(us, np.float64)
+    vs64 = np.asarray(vs, np.float64)
     d, inv, pos = [], [], []
     for k in range(3):
-        dk = (M[k, 0] * us32).astype(_F32)[None, :] + (M[k, 1] * vs32 + M[k, 2]).astype(_F32)[:, None]
+        # world ray direction R @ inv(K) @ [u, v, 1] (camera z component 1 => t is z-depth)
+        dk = (M[k, 0] * us64).astype(_F32)[None, :] + (M[k, 1] * vs64 + M[k, 2]).astype(_F32)[:, None]
         dk[dk == 0] = _F32(1e-30)
         d.append(dk)
         inv.append(_F32(1.0) / dk)
@@ -1148,7 +1157,7 @@ def render_frame(scene: Scene, T_wc: np.ndarray, K: np.ndarray, width: int, heig
     yr = (Ki[1, 1] * vs + Ki[1, 2])[:, None]
     dn2_full = (xr * xr + (yr * yr + 1.0)).astype(_F32)
     rgbf = np.empty((H, W, 3), _F32)
-    rows = max(1, 16384 // (W * S * S))        # pixel rows per block (cache-sized blocks)
+    rows = max(1, _BLOCK_SAMPLES // (W * S * S))  # pixel rows per block (cache-sized blocks)
     inv_s2 = _F32(1.0 / (S * S))
     for r in range(0, H, rows):
         r1 = min(H, r + rows)
@@ -1178,7 +1187,7 @@ def render_frame(scene: Scene, T_wc: np.ndarray, K: np.ndarray, width: int, heig
 def render_sequence(out_dir, num_frames: int = 60, width: int = 640, height: int = 480, seed: int = 0,
                     rot_deg_per_frame: float = 0.23, trans_m_per_frame: float = 0.005,
                     grayscale: bool = False, image_ext: str = ".png", supersample: int = 2,
-                    progress: Optional[Callable[[int, int], None]] = None) -> dict:
+                    progress: Optional[Callable[[int, int], None]] = None, every: int = 1) -> dict:
     """Render a handheld sequence to ``out_dir`` in the 7-Scenes layout.
 
     Files (frame index i zero-padded to 6 digits):
@@ -1195,7 +1204,9 @@ def render_sequence(out_dir, num_frames: int = 60, width: int = 640, height: int
     ``make_scene(seed)`` and ``handheld_trajectory(num_frames, seed, ...)``
     are used; K is ``default_intrinsics(width, height)``.  ``progress``, if
     given, is called as ``progress(i, num_frames)`` after frame i (0-based)
-    is written.  Creates ``out_dir`` (and parents) if needed.
+    is written.  ``every`` > 1 renders only frames 0, every, 2 * every, ... (keeping their
+    indices in the names): what a pipeline run with ``--every`` reads of the full sequence.
+    Creates ``out_dir`` (and parents) if needed.
 
     Returns ``{"K": (3, 3) float64, "poses": (N, 4, 4) float64, "out_dir": str}``.
     """
@@ -1206,7 +1217,7 @@ def render_sequence(out_dir, num_frames: int = 60, width: int = 640, height: int
     poses = handheld_trajectory(num_frames, seed, rot_deg_per_frame, trans_m_per_frame)
     np.savetxt(os.path.join(out, "camera-intrinsics.txt"), K, fmt="%.12e")
     ext = image_ext if image_ext.startswith(".") else "." + image_ext
-    for i in range(poses.shape[0]):
+    for i in range(0, poses.shape[0], max(int(every), 1)):
         rgb, depth = render_frame(scene, poses[i], K, width, height, supersample)
         stem = os.path.join(out, "frame-%06d" % i)
         if grayscale:
