@@ -150,7 +150,9 @@ def estimate_pose(
     """Relative pose of a pair from undistorted pixel correspondences (N, 2); None when it fails.
 
     ``seed`` is mixed with ``config.seed`` so each pair gets its own reproducible RANSAC stream.
-    Inliers are recounted against the final (refined) pose with the same threshold.
+    After LO-RANSAC and refinement, the pose is refined again on the matches within three robust
+    standard deviations of the inliers' residuals. Inliers are recounted against the final pose
+    with the RANSAC threshold.
     """
     if len(points0) < 5:
         return None
@@ -162,5 +164,17 @@ def estimate_pose(
     )
     if result is None:
         return None
-    err = sampson_error_px(points0, points1, K, result.R, result.t)
-    return PoseEstimate(R=result.R, t=result.t, inlier_mask=err <= config.max_error_px)
+    R, t = result.R, result.t
+    err = sampson_error_px(points0, points1, K, R, t)
+    inliers = err <= config.max_error_px
+    if config.refine and inliers.sum() >= 20:
+        # Refine once more on the matches within 3 sigma of the inliers' own noise level: the fixed
+        # RANSAC threshold admits coarse-scale keypoints whose error is several times the typical one.
+        sigma = 1.4826 * float(np.median(err[inliers]))
+        tight = err <= min(config.max_error_px, 3.0 * sigma)
+        if 20 <= tight.sum() < inliers.sum():
+            refined = colmap_adapter.refine_relative_pose(R, t, points0, points1, tight, K, image_size)
+            if refined is not None:
+                R, t = refined.R, refined.t
+                err = sampson_error_px(points0, points1, K, R, t)
+    return PoseEstimate(R=R, t=t, inlier_mask=err <= config.max_error_px)

@@ -323,6 +323,7 @@ def _prepare_output(out: Path, fp: str, overwrite: bool) -> None:
 def _identity(plans: list[SequencePlan], config: PreprocessConfig) -> dict[str, Any]:
     return {
         "format_version": shards.VERSION,
+        "weakrect_version": __version__,
         "config": to_dict(config),
         "sequences": [
             {"name": p.sequence.name, "kind": p.sequence.kind, "path": str(p.sequence.path.resolve()),
