@@ -124,13 +124,15 @@ class PoseConfig:
     min_num_trials: int = 100  # pycolmap's default 1000 costs time without gaining accuracy here
     max_num_trials: int = 10000
     confidence: float = 0.9999
-    refine: bool = True  # non-linear refinement on the inliers after LO-RANSAC
+    refine: bool = True  # non-linear refinement on all inliers, then on the tight ones, after LO-RANSAC
+    ransac_max_points: int = 500  # RANSAC runs on a seeded subset of this many matches (0 = all)
     seed: int = 0
 
     def validate(self) -> None:
         require(self.max_error_px > 0, "pose max_error_px must be > 0")
         require(1 <= self.min_num_trials <= self.max_num_trials, "pose needs 1 <= min_num_trials <= max_num_trials")
         require(0 < self.confidence < 1, "pose confidence must be in (0, 1)")
+        require(self.ransac_max_points == 0 or self.ransac_max_points >= 20, "ransac_max_points must be 0 or >= 20")
 
 
 @dataclass
@@ -150,30 +152,39 @@ def estimate_pose(
     """Relative pose of a pair from undistorted pixel correspondences (N, 2); None when it fails.
 
     ``seed`` is mixed with ``config.seed`` so each pair gets its own reproducible RANSAC stream.
-    After LO-RANSAC and refinement, the pose is refined again on the matches within three robust
-    standard deviations of the inliers' residuals. Inliers are recounted against the final pose
-    with the RANSAC threshold.
+    LO-RANSAC runs on at most ``ransac_max_points`` matches; the pose is then refined on every
+    inlier, and again on the matches within three robust standard deviations of the inliers'
+    residuals. Inliers are recounted against the final pose with the RANSAC threshold.
     """
     if len(points0) < 5:
         return None
+    stream = (config.seed * 1_000_003 + seed) % (2**31 - 1)
+    sample = np.arange(len(points0))
+    if config.ransac_max_points and len(points0) > config.ransac_max_points:
+        # Hypotheses are found and scored on a seeded subset; the refinements below use every match.
+        sample = np.sort(np.random.default_rng(stream).choice(len(points0), config.ransac_max_points, replace=False))
     result = colmap_adapter.estimate_relative_pose(
-        points0, points1, K, image_size,
+        points0[sample], points1[sample], K, image_size,
         max_error_px=config.max_error_px, min_num_trials=config.min_num_trials,
-        max_num_trials=config.max_num_trials, confidence=config.confidence,
-        seed=(config.seed * 1_000_003 + seed) % (2**31 - 1), refine=config.refine,
+        max_num_trials=config.max_num_trials, confidence=config.confidence, seed=stream, refine=False,
     )
     if result is None:
         return None
     R, t = result.R, result.t
     err = sampson_error_px(points0, points1, K, R, t)
-    inliers = err <= config.max_error_px
-    if config.refine and inliers.sum() >= 20:
-        # Refine once more on the matches within 3 sigma of the inliers' own noise level: the fixed
-        # RANSAC threshold admits coarse-scale keypoints whose error is several times the typical one.
-        sigma = 1.4826 * float(np.median(err[inliers]))
-        tight = err <= min(config.max_error_px, 3.0 * sigma)
-        if 20 <= tight.sum() < inliers.sum():
-            refined = colmap_adapter.refine_relative_pose(R, t, points0, points1, tight, K, image_size)
+    if config.refine:
+        # First on all RANSAC inliers, then on the matches within 3 sigma of the inliers' own noise
+        # level: the fixed RANSAC threshold admits coarse-scale keypoints whose error is several
+        # times the typical one.
+        for pass_ in range(2):
+            inliers = err <= config.max_error_px
+            mask = inliers
+            if pass_ == 1:
+                sigma = 1.4826 * float(np.median(err[inliers]))
+                mask = err <= min(config.max_error_px, 3.0 * sigma)
+            if mask.sum() < 20:
+                break
+            refined = colmap_adapter.refine_relative_pose(R, t, points0, points1, mask, K, image_size)
             if refined is not None:
                 R, t = refined.R, refined.t
                 err = sampson_error_px(points0, points1, K, R, t)
