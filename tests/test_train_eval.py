@@ -1,0 +1,64 @@
+"""Depth metrics on hand-made inputs, and reading evaluation frames in both layouts."""
+
+import cv2
+import numpy as np
+import pytest
+
+from weakrect.errors import InputError
+from weakrect.train.evaluate import depth_metrics, find_frames, mean_metrics, read_depth
+
+
+def test_a_perfect_prediction_up_to_scale_scores_perfectly():
+    gt = np.array([[1.0, 2.0], [3.0, 4.0]])
+    for pred in (gt, 2.5 * gt):
+        m = depth_metrics(pred, gt)
+        assert m["abs_rel"] == pytest.approx(0) and m["rmse"] == pytest.approx(0) and m["log10"] == pytest.approx(0)
+        assert m["a1"] == m["a2"] == m["a3"] == 1
+
+
+def test_metrics_by_hand():
+    gt = np.array([1.0, 2.0, 4.0, 8.0])
+    pred = np.array([1.0, 2.0, 2.0, 8.0])
+    # median scaling: 3 / 2 -> [1.5, 3, 3, 12], capped at 10 m -> [1.5, 3, 3, 10]
+    m = depth_metrics(pred, gt, max_depth=10.0)
+    p = np.array([1.5, 3.0, 3.0, 10.0])
+    assert m["abs_rel"] == pytest.approx(np.mean([0.5, 0.5, 0.25, 0.25]))
+    assert m["rmse"] == pytest.approx(np.sqrt(np.mean((gt - p) ** 2)))
+    assert m["log10"] == pytest.approx(np.mean(np.abs(np.log10(gt) - np.log10(p))))
+    # ratios 1.5, 1.5, 1.333, 1.25: none below 1.25, all below 1.5625
+    assert (m["a1"], m["a2"], m["a3"]) == (0.0, 1.0, 1.0)
+
+
+def test_invalid_and_far_ground_truth_is_ignored():
+    gt = np.array([0.0, 2.0, 4.0, 65.535, np.nan])
+    pred = np.array([9.0, 2.0, 4.0, 1.0, 3.0])
+    m = depth_metrics(pred, gt, max_depth=10.0)
+    assert m["abs_rel"] == pytest.approx(0) and m["a1"] == 1
+    assert depth_metrics(pred, np.zeros(5)) is None
+    means = mean_metrics([m, None, depth_metrics(np.array([1.0, 1.0]), np.array([1.0, 3.0]))])
+    assert means["num_images"] == 2
+    assert means["abs_rel"] == pytest.approx((0 + np.mean([1.0, 1 / 3])) / 2)
+
+
+def test_frames_in_a_color_and_depth_folder(tmp_path):
+    (tmp_path / "color").mkdir()
+    (tmp_path / "depth").mkdir()
+    for name in ("a", "b"):
+        cv2.imwrite(str(tmp_path / "color" / f"{name}.jpg"), np.zeros((8, 8, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "depth" / "a.png"), np.full((8, 8), 2500, np.uint16))
+    np.save(tmp_path / "depth" / "b.npy", np.full((8, 8), 1.25, np.float32))
+    frames = find_frames(tmp_path)
+    assert [f.name for f in frames] == ["a", "b"]
+    assert read_depth(frames[0].depth, 1000.0) == pytest.approx(np.full((8, 8), 2.5))
+    assert read_depth(frames[1].depth, 1000.0) == pytest.approx(np.full((8, 8), 1.25))
+    with pytest.raises(InputError):
+        find_frames(tmp_path / "color")
+
+
+def test_seven_scenes_frames(seven_scenes):
+    frames = find_frames(seven_scenes)
+    assert len(frames) == 150 and frames[0].color.name == "frame-000000.color.jpg"
+    depth = read_depth(frames[0].depth, 1000.0)
+    assert depth.shape == (480, 640)
+    valid = depth[(depth > 0.1) & (depth < 10)]
+    assert valid.size > 0.5 * depth.size and 0.3 < np.median(valid) < 5

@@ -1,0 +1,218 @@
+"""Weakrect shards as a PyTorch dataset of (image0, image1, K) training samples, with augmentation.
+
+Sampling is a pure function of a *stream position*: position p is item ``perm_e[p mod n]`` of epoch
+``e = p // n`` (``perm_e`` a permutation seeded by (seed, e)), augmented with a generator seeded by
+(seed, p). A loader feeds positions ``range(step * batch, steps * batch)``, so any number of workers,
+fork or spawn, and a resumed run all see exactly the same samples.
+
+HDF5 files are opened lazily by the process that reads them and reopened after a fork; a dataset
+pickled for spawn carries no handles. The train/validation split is in ``split``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import cv2
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from .. import shards
+from ..errors import DatasetError
+from .geometry import scale_intrinsics
+from .split import PairRef
+
+
+# --- augmentation (numpy, float32 H x W x 3 images in [0, 1]; K is 3 x 3 of those images) ---------
+
+
+def resize(images: Sequence[np.ndarray], K: np.ndarray, width: int, height: int) -> tuple[list[np.ndarray], np.ndarray]:
+    """Resize every image to (width, height) and scale K to match."""
+    h, w = images[0].shape[:2]
+    if (w, h) == (width, height):
+        return list(images), np.asarray(K, dtype=np.float64)
+    interp = cv2.INTER_AREA if width < w and height < h else cv2.INTER_LINEAR
+    out = [cv2.resize(im, (width, height), interpolation=interp) for im in images]
+    return out, scale_intrinsics(K, width / w, height / h)
+
+
+def flip_horizontal(images: Sequence[np.ndarray], K: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """Mirror the images left-right. The result is the image of the mirrored scene (x -> -x in every
+    camera) through ``K' = F @ K @ diag(-1, 1, 1)``, F mapping u to ``w - 1 - u``: cx' = w - 1 - cx and
+    the skew changes sign. Relative poses mirror as ``M R M``, ``M t`` (M = diag(-1, 1, 1))."""
+    w = images[0].shape[1]
+    F_ = np.array([[-1.0, 0.0, w - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    return [np.ascontiguousarray(im[:, ::-1]) for im in images], F_ @ K @ np.diag([-1.0, 1.0, 1.0])
+
+
+def scale_and_crop(
+    images: Sequence[np.ndarray], K: np.ndarray, scale: float, x0_frac: float, y0_frac: float
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Zoom in by ``scale`` >= 1 and crop back to the original size at the offset given as fractions
+    of the slack; K is scaled and shifted by the crop."""
+    h, w = images[0].shape[:2]
+    sw, sh = max(w, int(round(w * scale))), max(h, int(round(h * scale)))
+    x0, y0 = int(round(x0_frac * (sw - w))), int(round(y0_frac * (sh - h)))
+    out = [cv2.resize(im, (sw, sh), interpolation=cv2.INTER_LINEAR)[y0 : y0 + h, x0 : x0 + w] for im in images]
+    K = scale_intrinsics(K, sw / w, sh / h)
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    return out, K
+
+
+def color_jitter(images: Sequence[np.ndarray], brightness: float, contrast: float, saturation: float) -> list[np.ndarray]:
+    """The same photometric change for every image of a sample (so the photometric loss still holds):
+    brightness and contrast factors around 1 (contrast about mid-grey), saturation about each pixel's
+    grey value."""
+    out = []
+    for im in images:
+        im = im * brightness
+        im = (im - 0.5) * contrast + 0.5
+        grey = im.mean(axis=2, keepdims=True)
+        im = grey + (im - grey) * saturation
+        out.append(np.clip(im, 0.0, 1.0).astype(np.float32))
+    return out
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """Random augmentation parameters; each transform keeps K consistent with the images."""
+
+    flip_prob: float = 0.5
+    max_scale: float = 1.15
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+
+    def apply(self, images: list[np.ndarray], K: np.ndarray, rng: np.random.Generator) -> tuple[list[np.ndarray], np.ndarray]:
+        # Draw every number first so that the stream of draws does not depend on the branches taken.
+        flip = rng.random() < self.flip_prob
+        scale = rng.uniform(1.0, self.max_scale)
+        x0, y0 = rng.random(), rng.random()
+        jitter = rng.uniform(-1, 1, size=3) * (self.brightness, self.contrast, self.saturation) + 1.0
+        if flip:
+            images, K = flip_horizontal(images, K)
+        if self.max_scale > 1.0:
+            images, K = scale_and_crop(images, K, scale, x0, y0)
+        return color_jitter(images, *jitter), K
+
+
+# --- the dataset ------------------------------------------------------------------------------------
+
+
+class PairDataset(Dataset):
+    """Samples ``{"img0", "img1": (3, H, W) float32 in [0, 1], "K": (3, 3) float32, "index": int}``.
+
+    Indexed by stream position (module docstring); ``len`` is the number of pairs. ``size`` is the
+    (width, height) the images are resized to (default: the first pair's stored size).
+    """
+
+    def __init__(
+        self,
+        refs: Sequence[PairRef],
+        size: tuple[int, int] | None = None,
+        augmentation: Augmentation | None = None,
+        seed: int = 0,
+        shuffle: bool = True,
+    ):
+        if not refs:
+            raise DatasetError("no pairs to train on")
+        self.refs = list(refs)
+        self.augmentation = augmentation
+        self.seed = int(seed)
+        self.shuffle = shuffle
+        self._files: dict[str, h5py.File] = {}
+        self._pid = os.getpid()
+        self._perm: tuple[int, np.ndarray] | None = None
+        if size is None:
+            h, w = self.read(0)["image0"].shape[:2]
+            self.close()
+            size = (w, h)
+        self.size = (int(size[0]), int(size[1]))
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_files"] = {}
+        state["_perm"] = None
+        return state
+
+    def close(self) -> None:
+        for f in self._files.values():
+            f.close()
+        self._files = {}
+
+    def _file(self, path: str) -> h5py.File:
+        if os.getpid() != self._pid:  # forked: the parent's handles are not ours to use
+            self._files, self._pid = {}, os.getpid()
+        f = self._files.get(path)
+        if f is None:
+            try:
+                f = self._files[path] = h5py.File(path, "r")
+            except OSError as exc:
+                raise DatasetError(f"shard {path} is unreadable: {exc}") from exc
+        return f
+
+    def read(self, item: int) -> dict[str, Any]:
+        """The stored pair ``item`` as ``shards.read_pair`` returns it."""
+        ref = self.refs[item]
+        try:
+            return shards.read_pair(self._file(ref.shard), ref.group)
+        except (OSError, KeyError) as exc:
+            raise DatasetError(f"pair {ref.group} of {ref.shard} is unreadable: {exc}") from exc
+
+    def item_at(self, position: int) -> int:
+        epoch, i = divmod(int(position), len(self.refs))
+        if not self.shuffle:
+            return i
+        if self._perm is None or self._perm[0] != epoch:
+            self._perm = (epoch, np.random.default_rng([self.seed, epoch]).permutation(len(self.refs)))
+        return int(self._perm[1][i])
+
+    def __getitem__(self, position: int) -> dict[str, Any]:
+        item = self.item_at(position)
+        pair = self.read(item)
+        images = [np.asarray(pair[k], dtype=np.float32) / 255.0 for k in ("image0", "image1")]
+        images, K = resize(images, pair["K"], *self.size)
+        if self.augmentation is not None:
+            rng = np.random.default_rng([self.seed, 1, int(position)])
+            images, K = self.augmentation.apply(images, K, rng)
+        sample = {f"img{i}": torch.from_numpy(np.ascontiguousarray(im.transpose(2, 0, 1))) for i, im in enumerate(images)}
+        sample["K"] = torch.from_numpy(np.asarray(K, dtype=np.float32))
+        sample["index"] = item
+        return sample
+
+
+def _worker_init(_: int) -> None:
+    # Ctrl-C is the main process's to handle (it saves a checkpoint); a worker killed by it would
+    # make the loader fail before the checkpoint is written. (No cv2.setNumThreads here: in a forked
+    # child of a process that used OpenCV's thread pool it never returns.)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def make_loader(
+    dataset: PairDataset,
+    batch_size: int,
+    start: int,
+    stop: int,
+    num_workers: int = 0,
+    start_method: str | None = None,
+    pin_memory: bool = False,
+) -> DataLoader:
+    """Batches of stream positions ``start .. stop - 1`` in order (see the module docstring)."""
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=range(start, stop),
+        num_workers=num_workers,
+        multiprocessing_context=start_method if num_workers > 0 else None,
+        worker_init_fn=_worker_init if num_workers > 0 else None,
+        pin_memory=pin_memory,
+    )

@@ -1,0 +1,191 @@
+"""``weakrect eval``: single-view depth accuracy of a trained run, as SC-Depth reports it.
+
+Per image: ground-truth pixels with ``min_depth < d < max_depth`` count, the prediction is scaled by
+``median(gt) / median(pred)`` (self-supervised depth has no scale), clamped to
+``[min_depth, max_depth]``, and ``abs_rel``, ``log10``, ``rmse`` (metres), ``a1``-``a3`` (share of
+pixels with ``max(gt/pred, pred/gt) < 1.25**i``) are computed; the figures are means over images.
+A constant-depth prediction is scored the same way, as the baseline a trained model must beat.
+
+Frames: a 7-Scenes sequence folder (``*.color.jpg`` or ``*.color.png`` beside ``*.depth.png``) or a
+folder with ``color/`` and ``depth/`` subfolders matched by file stem (depth ``.png`` scaled by
+``depth_scale``, or ``.npy`` in metres). Depth 0 (and 7-Scenes' 65535, beyond any max_depth) is
+invalid.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..errors import InputError
+from .networks import DispResNet
+from .trainer import CHECKPOINT_DIR, LAST, load_checkpoint, resolve_device
+
+METRICS = ("abs_rel", "log10", "rmse", "a1", "a2", "a3")
+COLOR_EXTS = (".jpg", ".jpeg", ".png")
+
+
+def depth_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float = 0.1, max_depth: float = 10.0) -> dict[str, float] | None:
+    """The metrics of one (H, W) prediction against ground truth in metres (None: no valid pixel)."""
+    gt = np.asarray(gt, dtype=np.float64)
+    pred = np.asarray(pred, dtype=np.float64)
+    valid = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth) & np.isfinite(pred) & (pred > 0)
+    if not valid.any():
+        return None
+    g, p = gt[valid], pred[valid]
+    p = np.clip(p * np.median(g) / np.median(p), min_depth, max_depth)
+    ratio = np.maximum(g / p, p / g)
+    return {
+        "abs_rel": float(np.mean(np.abs(g - p) / g)),
+        "log10": float(np.mean(np.abs(np.log10(g) - np.log10(p)))),
+        "rmse": float(np.sqrt(np.mean((g - p) ** 2))),
+        "a1": float(np.mean(ratio < 1.25)),
+        "a2": float(np.mean(ratio < 1.25**2)),
+        "a3": float(np.mean(ratio < 1.25**3)),
+    }
+
+
+def mean_metrics(per_image: Iterable[dict[str, float] | None]) -> dict[str, float]:
+    """Means over the images that had valid pixels; ``num_images`` counts them."""
+    rows = [m for m in per_image if m is not None]
+    out = {k: float(np.mean([m[k] for m in rows])) if rows else float("nan") for k in METRICS}
+    out["num_images"] = len(rows)
+    return out
+
+
+@dataclass(frozen=True)
+class Frame:
+    name: str
+    color: Path
+    depth: Path
+
+
+def find_frames(folder: str | os.PathLike) -> list[Frame]:
+    """The colour/depth frames of ``folder`` (layouts in the module docstring), sorted by name."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder} is not a folder")
+    frames: list[Frame] = []
+    if (folder / "color").is_dir() and (folder / "depth").is_dir():
+        depths = {p.stem: p for p in (folder / "depth").iterdir() if p.suffix.lower() in (".png", ".npy")}
+        for p in sorted((folder / "color").iterdir()):
+            if p.suffix.lower() in COLOR_EXTS and p.stem in depths:
+                frames.append(Frame(p.stem, p, depths[p.stem]))
+    else:
+        for p in sorted(folder.iterdir()):
+            stem, ext = os.path.splitext(p.name)
+            if ext.lower() in COLOR_EXTS and stem.endswith(".color"):
+                base = stem[: -len(".color")]
+                depth = folder / f"{base}.depth.png"
+                if depth.is_file():
+                    frames.append(Frame(base, p, depth))
+    if not frames:
+        raise InputError(f"no colour frames with depth in {folder} (7-Scenes *.color.jpg + *.depth.png, or color/ + depth/)")
+    return frames
+
+
+def read_color(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"cannot read image {path}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_depth(path: Path, depth_scale: float) -> np.ndarray:
+    """(H, W) float32 depth in metres; 0 where invalid."""
+    if path.suffix.lower() == ".npy":
+        depth = np.load(path).astype(np.float32)
+    else:
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.ndim != 2:
+            raise InputError(f"cannot read depth map {path} (expected a one-channel PNG)")
+        depth = raw.astype(np.float32) / float(depth_scale)
+    return np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def resolve_checkpoint(run_or_checkpoint: str | os.PathLike) -> Path:
+    """A run folder's ``checkpoints/last.pt``, or the checkpoint file itself."""
+    path = Path(run_or_checkpoint)
+    if path.is_dir():
+        path = path / CHECKPOINT_DIR / LAST
+    if not path.is_file():
+        raise InputError(f"no checkpoint at {path}")
+    return path
+
+
+class DepthPredictor:
+    """The depth network of a checkpoint: RGB uint8 (H, W, 3) -> depth (H, W) at the input's size,
+    computed at the training resolution."""
+
+    def __init__(self, checkpoint: str | os.PathLike, device: str | None = None):
+        self.path = resolve_checkpoint(checkpoint)
+        ckpt = load_checkpoint(self.path)
+        self.step = int(ckpt["step"])
+        self.size = tuple(int(v) for v in ckpt["size"])  # (width, height)
+        self.device = resolve_device(device)
+        self.net = DispResNet()
+        prefix = "depth_net."
+        self.net.load_state_dict({k[len(prefix):]: v for k, v in ckpt["model"].items() if k.startswith(prefix)})
+        self.net.to(self.device).eval()
+
+    @torch.no_grad()
+    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+        h, w = rgb.shape[:2]
+        interp = cv2.INTER_AREA if self.size[0] < w else cv2.INTER_LINEAR
+        small = cv2.resize(rgb, self.size, interpolation=interp).astype(np.float32) / 255.0
+        x = torch.from_numpy(small.transpose(2, 0, 1)).unsqueeze(0).to(self.device)
+        depth = F.interpolate(self.net.depth(x), size=(h, w), mode="bilinear", align_corners=False)
+        return depth[0, 0].cpu().numpy()
+
+
+def evaluate(
+    run_or_checkpoint: str | os.PathLike,
+    frames: str | os.PathLike,
+    out: str | os.PathLike | None = None,
+    *,
+    max_depth: float = 10.0,
+    min_depth: float = 0.1,
+    depth_scale: float = 1000.0,
+    stride: int = 1,
+    device: str | None = None,
+) -> dict[str, Any]:
+    """Score a run's depth network on ``frames``; the result (also written to ``out`` as JSON) holds
+    the METRICS at top level, ``num_images``, the checkpoint and its step, and ``constant_depth``,
+    the same metrics of a constant prediction."""
+    if stride < 1:
+        raise InputError("--stride must be >= 1")
+    if not 0 <= min_depth < max_depth:
+        raise InputError("need 0 <= --min-depth < --max-depth")
+    predictor = DepthPredictor(run_or_checkpoint, device)
+    model_rows, constant_rows = [], []
+    for frame in find_frames(frames)[::stride]:
+        rgb = read_color(frame.color)
+        gt = read_depth(frame.depth, depth_scale)
+        if gt.shape != rgb.shape[:2]:
+            gt = cv2.resize(gt, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
+        model_rows.append(depth_metrics(predictor(rgb), gt, min_depth, max_depth))
+        constant_rows.append(depth_metrics(np.ones_like(gt), gt, min_depth, max_depth))
+    result: dict[str, Any] = dict(mean_metrics(model_rows))
+    result.update(
+        checkpoint=str(predictor.path),
+        step=predictor.step,
+        frames=str(frames),
+        min_depth=min_depth,
+        max_depth=max_depth,
+        constant_depth=mean_metrics(constant_rows),
+    )
+    if result["num_images"] == 0:
+        raise InputError(f"no frame of {frames} has ground-truth depth in ({min_depth}, {max_depth}) m")
+    if out is not None:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+    return result

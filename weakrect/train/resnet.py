@@ -1,0 +1,119 @@
+"""ResNet-18 in plain torch, with torchvision's module and state-dict names.
+
+torchvision cannot be installed beside this project's torch, so the encoder is written here; its
+parameter names (``conv1``, ``bn1``, ``layer1.0.conv1``, ``layer2.0.downsample.0``, ...) match
+torchvision's ``resnet18`` so that an ImageNet state dict saved from torchvision loads as it is.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+from torch import nn
+
+from ..errors import InputError
+
+# Channels of the five feature maps the encoder returns (strides 2, 4, 8, 16, 32).
+ENCODER_CHANNELS = (64, 64, 128, 256, 512)
+
+# ImageNet-style input normalisation of monodepth2 and SC-Depth, for images in [0, 1].
+INPUT_MEAN = 0.45
+INPUT_STD = 0.225
+
+
+class BasicBlock(nn.Module):
+    """torchvision's two-convolution residual block."""
+
+    def __init__(self, in_channels: int, channels: int, stride: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_channels, channels, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(channels)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(channels, channels, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(channels)
+        self.downsample: nn.Module | None = None
+        if stride != 1 or in_channels != channels:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_channels, channels, 1, stride, bias=False), nn.BatchNorm2d(channels)
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return self.relu(out + identity)
+
+
+class ResNet18Encoder(nn.Module):
+    """ResNet-18 without its classifier, returning the five feature maps of a (B, C, H, W) image.
+
+    Input: images in [0, 1], ``in_channels`` = 3 x number of stacked images; they are normalised
+    inside. Output: a list of (B, 64, H/2, W/2), (B, 64, H/4, W/4), (B, 128, H/8, W/8),
+    (B, 256, H/16, W/16), (B, 512, H/32, W/32) (sizes rounded up, any H and W are accepted).
+    """
+
+    def __init__(self, in_channels: int = 3):
+        super().__init__()
+        self.in_channels = in_channels
+        self.conv1 = nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        self.layer1 = nn.Sequential(BasicBlock(64, 64), BasicBlock(64, 64))
+        self.layer2 = nn.Sequential(BasicBlock(64, 128, 2), BasicBlock(128, 128))
+        self.layer3 = nn.Sequential(BasicBlock(128, 256, 2), BasicBlock(256, 256))
+        self.layer4 = nn.Sequential(BasicBlock(256, 512, 2), BasicBlock(512, 512))
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = (x - INPUT_MEAN) / INPUT_STD
+        f0 = self.relu(self.bn1(self.conv1(x)))
+        f1 = self.layer1(self.maxpool(f0))
+        f2 = self.layer2(f1)
+        f3 = self.layer3(f2)
+        f4 = self.layer4(f3)
+        return [f0, f1, f2, f3, f4]
+
+
+def load_torchvision_state(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    """Read a torchvision ``resnet18`` state dict (a bare state dict, or one under "state_dict")."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, ValueError) as exc:
+        raise InputError(f"cannot read pretrained weights {path}: {exc}") from exc
+    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
+        state = state["state_dict"]
+    if not isinstance(state, dict) or "conv1.weight" not in state:
+        raise InputError(f"{path} is not a ResNet-18 state dict in torchvision's format (no conv1.weight)")
+    return state
+
+
+def load_pretrained(encoder: ResNet18Encoder, state: dict[str, torch.Tensor]) -> None:
+    """Copy ImageNet weights into ``encoder``; a first layer over n stacked images gets the
+    3-channel kernel repeated n times and divided by n (monodepth2's rule), so a stack of n equal
+    images gives the pretrained response. Raises InputError when the weights do not fit."""
+    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+    conv1 = state["conv1.weight"]
+    if conv1.shape[1] != 3:
+        raise InputError(f"pretrained conv1 has {conv1.shape[1]} input channels; expected 3")
+    if encoder.in_channels != 3:
+        if encoder.in_channels % 3:
+            raise InputError(f"cannot spread a 3-channel conv1 over {encoder.in_channels} channels")
+        n = encoder.in_channels // 3
+        state = dict(state, **{"conv1.weight": conv1.repeat(1, n, 1, 1) / n})
+    try:
+        missing, unexpected = encoder.load_state_dict(state, strict=False)
+    except RuntimeError as exc:  # a tensor of the wrong shape
+        raise InputError(f"pretrained weights do not fit ResNet-18: {exc}") from exc
+    missing = [k for k in missing if not k.endswith("num_batches_tracked")]
+    if missing or unexpected:
+        raise InputError(
+            "pretrained weights do not match ResNet-18: "
+            f"missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}"
+        )
