@@ -115,6 +115,8 @@ def run_unit(task: UnitTask) -> dict[str, Any]:
         t0 = time.perf_counter()
         image = sources.read_frame(Path(task.key_paths[key]))
         timings["decode"] += time.perf_counter() - t0
+        if image is not None and not any(task.image_size):  # no key frame header was readable
+            task.image_size = (image.shape[1], image.shape[0])
         if image is not None and (image.shape[1], image.shape[0]) != tuple(task.image_size):
             raise InputError(
                 f"frame {task.key_paths[key]} is {image.shape[1]}x{image.shape[0]}, but the sequence "
