@@ -22,6 +22,7 @@ import h5py
 import numpy as np
 
 from weakrect import geometry, rectify, shards, synthetic
+from weakrect.pipeline import STAGES
 
 ROOT = Path(__file__).resolve().parents[1] / "bench_out"
 
@@ -128,7 +129,7 @@ def weakrect_run(raw: Path, out: Path, jobs: int, every: int) -> dict:
 
 
 def show(name: str, r: dict) -> None:
-    stages = "  ".join(f"{s} {r['timings'].get(s, 0):.1f}s" for s in ("decode", "sift", "match", "gms", "pose", "warp", "write"))
+    stages = "  ".join(f"{s} {r['timings'].get(s, 0):.1f}s" for s in STAGES)
     acc = "n/a" if r["residual_deg_mean"] is None else f"{r['residual_deg_mean']:.3f} deg"
     print(f"{name:<22} {r['pairs']:>5} pairs  kept {r['kept']:>4}  {r['wall_s']:7.1f} s  {r['pairs_per_s']:6.2f} pairs/s  "
           f"peak {r['peak_rss_mb']:6.0f} MB  residual {acc}")

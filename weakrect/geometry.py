@@ -56,16 +56,21 @@ def sampson_error_px(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R:
     return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
 
 
-def rotation_removed_parallax_px(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Per-correspondence displacement (N,) in pixels left once the rotation R is removed.
+def rotation_flow_split(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotational ``H x0 - x0`` and translational ``x1 - H x0`` flow (N, 2) px of correspondences.
 
-    The first frame's points are mapped by the infinite homography ``K R inv(K)``; what is left
-    between them and the second frame's points is the translational (depth-carrying) flow.
+    ``H = K R inv(K)`` is the infinite homography: what is left between the mapped first-frame
+    points and the second frame's points is the translational (depth-carrying) flow.
     """
-    H = K @ R @ np.linalg.inv(K)
-    x0 = np.column_stack([points0, np.ones(len(points0))]) @ H.T
-    mapped = x0[:, :2] / x0[:, 2:3]
-    return np.linalg.norm(points1 - mapped, axis=1)
+    x0 = np.column_stack([np.asarray(points0, np.float64), np.ones(len(points0))])
+    hx = x0 @ (K @ R @ np.linalg.inv(K)).T
+    mapped = hx[:, :2] / hx[:, 2:3]
+    return mapped - x0[:, :2], np.asarray(points1, np.float64) - mapped
+
+
+def rotation_removed_parallax_px(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Per-correspondence displacement (N,) in pixels left once the rotation R is removed."""
+    return np.linalg.norm(rotation_flow_split(points0, points1, K, R)[1], axis=1)
 
 
 def homography_poses(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, threshold_px: float) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -417,7 +417,7 @@ def preprocess(
         results.append(result)
         progress("unit", **result)
 
-    manifest = _manifest(out, plans, results, seq_units, config, fp, identity, intrinsics, distortion, jobs, backend,
+    manifest = _manifest(out, plans, results, seq_units, config, fp, intrinsics, distortion, jobs, backend,
                          scheduler, overwrite, input_path)
     shards.write_manifest(out, manifest)
     shutil.rmtree(out / WORK_DIR, ignore_errors=True)  # caches of a finished run (features, video key frames)
@@ -448,7 +448,7 @@ def _run_tasks(tasks: list[UnitTask], jobs: int, backend: str, scheduler: str | 
             joblib.delayed(run_unit)(t) for t in tasks)
 
 
-def _manifest(out, plans, results, seq_units, config, fp, identity, intrinsics, distortion, jobs, backend,
+def _manifest(out, plans, results, seq_units, config, fp, intrinsics, distortion, jobs, backend,
               scheduler, overwrite, input_path) -> dict[str, Any]:
     by_shard = {r["shard"]: r for r in results}
     sequences, shard_list = [], []

@@ -43,7 +43,7 @@ from scipy.spatial.transform import Rotation
 
 from . import shards, sources
 from .errors import DatasetError, InputError
-from .geometry import PoseConfig, estimate_pose, rotation_angle_deg
+from .geometry import PoseConfig, estimate_pose, rotation_angle_deg, rotation_flow_split
 from .matching import MatchingConfig, extract_features, match_pair
 
 SOURCES = ("raw_gt", "dataset_gt", "matches")
@@ -72,14 +72,6 @@ def gt_flows(K: np.ndarray, R: np.ndarray, t: np.ndarray, points: np.ndarray, de
     rot = (hx[:2, ok] / hx[2:, ok]).T
     p = x[:2, ok].T
     return rot - p, full - rot
-
-
-def match_flows(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotational ``H x0 - x0`` and translational ``x1 - H x0`` flow of correspondences, H = K R inv(K)."""
-    x = np.column_stack([np.asarray(points0, np.float64), np.ones(len(points0))])
-    hx = x @ (K @ R @ np.linalg.inv(K)).T
-    hx = hx[:, :2] / hx[:, 2:]
-    return hx - x[:, :2], np.asarray(points1, np.float64) - hx
 
 
 def sample_valid_pixels(valid: np.ndarray, num_samples: int, rng: np.random.Generator) -> np.ndarray:
@@ -440,7 +432,7 @@ def _match_one(img0: np.ndarray, img1: np.ndarray, K: np.ndarray, seq: str, f0: 
     if pose is None or pose.num_inliers == 0:
         return None
     inl = pose.inlier_mask
-    rot, trans = match_flows(p0[inl], p1[inl], K, pose.R)
+    rot, trans = rotation_flow_split(p0[inl], p1[inl], K, pose.R)
     return _pair_stats(seq, f0, f1, pose.R, pose.t, rot, trans, False)
 
 
