@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import shutil
 import subprocess
 import sys
 import time
@@ -106,15 +107,20 @@ def naive(raw: Path, out: Path, every: int, k: int) -> dict:
 
 
 def weakrect_run(raw: Path, out: Path, jobs: int, every: int) -> dict:
-    """Run `weakrect preprocess` in a child process (its own peak memory) and read back its timings."""
+    """Run `weakrect preprocess` in a child process (its own peak memory) and read back its timings.
+
+    The output is cleared first: a finished dataset of the same configuration would be reused.
+    """
+    shutil.rmtree(out, ignore_errors=True)
     code = (
         "import json, resource, sys, time; from collections import Counter\n"
         "from weakrect.pipeline import preprocess, PreprocessConfig\n"
         "t = Counter(); n = [0]\n"
         "def prog(e, **i):\n"
-        "    if e == 'unit': t.update(i['timings'])\n"
+        "    if e in ('unit', 'features'): t.update(i['timings'])\n"
         f"s = time.perf_counter(); m = preprocess({str(raw)!r}, {str(out)!r}, PreprocessConfig.from_dict({{'sampling': {{'every': {every}}}}}), jobs={jobs}, overwrite=True, progress=prog)\n"
         "w = time.perf_counter() - s\n"
+        "from joblib.externals.loky import get_reusable_executor; get_reusable_executor().shutdown(wait=True)  # reap the workers: their peak counts\n"
         "peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024\n"
         "print(json.dumps({'pairs': m['totals']['candidate_pairs'], 'kept': m['num_pairs'], 'wall_s': w, 'pairs_per_s': m['totals']['candidate_pairs'] / w, 'timings': dict(t), 'peak_rss_mb': peak}))\n"
     )

@@ -22,6 +22,22 @@ def test_half_rotation_identity():
         np.testing.assert_allclose(R0, R1.T, atol=1e-12)
 
 
+def test_so3_exp_log_match_scipy_from_zero_to_pi():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    for angle in (0.0, 1e-12, 1e-7, 1e-3, 0.3, 1.0, 2.5, 3.1, np.pi - 1e-7):
+        for _ in range(20):
+            axis = rng.normal(size=3)
+            v = axis / np.linalg.norm(axis) * angle
+            R = Rotation.from_rotvec(v).as_matrix()
+            np.testing.assert_allclose(geometry.so3_exp(v), R, atol=1e-14)
+            # the log is unique below pi; at pi - 1e-7 the axis is still well defined
+            np.testing.assert_allclose(geometry.so3_log(R), Rotation.from_matrix(R).as_rotvec(), atol=1e-8 if angle > 3.1 else 1e-14)
+    Rpi = geometry.so3_exp([0.0, np.pi, 0.0])
+    np.testing.assert_allclose(geometry.so3_exp(geometry.so3_log(Rpi)), Rpi, atol=1e-12)
+
+
 def test_rotation_angle_small():
     R = geometry.so3_exp([0, np.radians(0.01), 0])
     assert geometry.rotation_angle_deg(R) == pytest.approx(0.01, rel=1e-6)

@@ -35,6 +35,26 @@ def test_ratio_test_equals_brute_force_knn():
     assert len(got) > 100
 
 
+def test_ratio_test_is_exact_across_blocks():
+    """SIFT descriptors are whole numbers, so the blocked float32 product gives exact distances:
+    the matches equal an int64 brute force exactly, on more rows than one block holds."""
+    K, a, b, *_ = _render_pair(640, 480)
+    cfg = matching.MatchingConfig(max_keypoints=1500)
+    f0 = matching.extract_features(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cfg)
+    f1 = matching.extract_features(cv2.cvtColor(b, cv2.COLOR_RGB2GRAY), cfg)
+    assert len(f0) > 2 * matching._BLOCK_ROWS
+    d0, d1 = f0.descriptors.astype(np.int64), f1.descriptors.astype(np.int64)
+    dist = (d0**2).sum(1)[:, None] + (d1**2).sum(1)[None, :] - 2 * d0 @ d1.T
+    nearest = np.argmin(dist, axis=1)
+    rows = np.arange(len(d0))
+    best = dist[rows, nearest]
+    dist[rows, nearest] = np.iinfo(np.int64).max
+    second = dist.min(axis=1)
+    keep = best < 0.8**2 * second
+    expected = np.column_stack([rows[keep], nearest[keep]])
+    np.testing.assert_array_equal(matching.ratio_test_matches(f0, f1, 0.8), expected)
+
+
 def test_gms_on_non_square_images_keeps_correct_matches():
     """GMS takes (width, height); on a portrait frame a swapped size would mis-grid the keypoints."""
     for width, height in ((480, 640), (640, 360)):

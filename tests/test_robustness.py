@@ -52,6 +52,8 @@ def test_interrupt_then_resume_equals_uninterrupted(small_synthetic, reference, 
     with pytest.raises(KeyboardInterrupt):
         preprocess(small_synthetic["dir"], out, PreprocessConfig.from_dict(FAST), progress=stop_after_two)
     assert not (out / "manifest.json").exists()
+    cached = list((out / ".work" / "features").rglob("*.npz"))
+    assert len(cached) == 6  # SIFT of every key frame ran ahead of the units and is kept for the resume
     # power loss in the middle of the next shard: a partial file, and a damaged file under a final name
     (out / "shards" / "leftover.h5.partial").write_bytes(b"\x89HDF\r\n")
     finished = sorted((out / "shards").glob("*.h5"))
@@ -60,8 +62,26 @@ def test_interrupt_then_resume_equals_uninterrupted(small_synthetic, reference, 
     preprocess(small_synthetic["dir"], out, PreprocessConfig.from_dict(FAST), progress=lambda e, **i: events.append((e, i)))
     plan = next(i for e, i in events if e == "plan")
     assert plan["reused_units"] == 1  # the intact shard is reused, the damaged one redone
+    assert plan["feature_frames"] == 0  # and no key frame's SIFT is computed again
     assert pairs_of(out) == reference[1]
     assert not list(out.rglob("*.partial"))
+    assert not (out / ".work").exists()
+
+
+def test_compression_choices_store_the_same_pixels(small_synthetic, reference, tmp_path):
+    for choice in ("gzip", "none"):
+        out = tmp_path / choice
+        r = CliRunner().invoke(main, ["preprocess", str(small_synthetic["dir"]), str(out), *FAST_ARGS, "--compression", choice])
+        assert r.exit_code == 0, r.output
+        assert pairs_of(out) == reference[1]
+        path, group = next(shards.iter_pair_refs(out))
+        with h5py.File(path, "r") as f:
+            assert f[group]["image0"].compression == (None if choice == "none" else choice)
+    path, group = next(shards.iter_pair_refs(reference[0]))
+    with h5py.File(path, "r") as f:
+        assert f[group]["image0"].compression == "lzf"  # the default
+    r = CliRunner().invoke(main, ["preprocess", str(small_synthetic["dir"]), str(tmp_path / "x"), *FAST_ARGS, "--compression", "zip"])
+    assert r.exit_code == 2 and "--compression" in r.output
 
 
 def test_kill_9_mid_run_then_resume(small_synthetic, reference, tmp_path):

@@ -19,6 +19,7 @@ from .filters import REASONS, FilterConfig
 from .geometry import PoseConfig
 from .matching import MatchingConfig
 from .rectify import RectifyConfig
+from .shards import COMPRESSION, ShardConfig
 from .sampling import SamplingConfig
 
 log = logging.getLogger("weakrect")
@@ -84,10 +85,13 @@ S, M, P, R, F = SamplingConfig(), MatchingConfig(), PoseConfig(), RectifyConfig(
 @click.option("--min-trials", default=P.min_num_trials, help="Minimum RANSAC trials.")
 @click.option("--max-trials", default=P.max_num_trials, help="Maximum RANSAC trials.")
 @click.option("--confidence", default=P.confidence, help="RANSAC confidence.")
-@click.option("--ransac-max-points", default=P.ransac_max_points, help="RANSAC on a seeded subset of this many matches (0 = all); refinement uses all.")
+@click.option("--ransac-max-points", default=P.ransac_max_points, help="RANSAC on a seeded subset of this many matches (0 = all).")
+@click.option("--refine-max-points", default=P.refine_max_points, help="First refinement on a seeded subset of this many inliers (0 = all); the final one uses every tight match.")
 @click.option("--seed", default=P.seed, help="RANSAC seed (reruns give identical output).")
 @click.option("--size", default=f"{R.width}x{R.height}", help="Stored image size WxH.")
 @click.option("--interpolation", type=click.Choice(["linear", "cubic"]), default=R.interpolation, help="Warp interpolation.")
+@click.option("--compression", type=click.Choice(list(COMPRESSION)), default=ShardConfig().compression,
+              help="Image compression in the shards (lzf: fast; gzip: level 1, smaller, readable by any HDF5 tool).")
 @click.option("--min-matches", default=F.min_matches, help="Reject pairs with fewer GMS matches.")
 @click.option("--min-inliers", default=F.min_inliers, help="Reject pairs with fewer essential-matrix inliers.")
 @click.option("--min-inlier-ratio", default=F.min_inlier_ratio, help="Reject pairs with inliers / matches below this.")
@@ -104,7 +108,7 @@ S, M, P, R, F = SamplingConfig(), MatchingConfig(), PoseConfig(), RectifyConfig(
 @click.pass_context
 def preprocess(ctx: click.Context, input_path: str, output: str, intrinsics, distortion, every, k, unit_size,
                max_keypoints, contrast_threshold, ratio, gms, gms_threshold, max_error, min_trials, max_trials,
-               confidence, ransac_max_points, seed, size, interpolation, min_matches, min_inliers, min_inlier_ratio, max_ambiguity,
+               confidence, ransac_max_points, refine_max_points, seed, size, interpolation, compression, min_matches, min_inliers, min_inlier_ratio, max_ambiguity,
                rival_cost_ratio, min_parallax, min_crop, max_aspect_distortion, jobs, backend, scheduler, overwrite, quiet) -> None:
     """Turn raw sequences under INPUT into a dataset of weakly rectified pairs in OUTPUT."""
     from . import sources
@@ -116,11 +120,13 @@ def preprocess(ctx: click.Context, input_path: str, output: str, intrinsics, dis
         "matching": {"max_keypoints": max_keypoints, "contrast_threshold": contrast_threshold, "ratio": ratio,
                      "gms": gms, "gms_threshold": gms_threshold},
         "pose": {"max_error_px": max_error, "min_num_trials": min_trials, "max_num_trials": max_trials,
-                 "confidence": confidence, "ransac_max_points": ransac_max_points, "seed": seed},
+                 "confidence": confidence, "ransac_max_points": ransac_max_points,
+                 "refine_max_points": refine_max_points, "seed": seed},
         "rectify": {"width": width, "height": height, "interpolation": interpolation},
         "filter": {"min_matches": min_matches, "min_inliers": min_inliers, "min_inlier_ratio": min_inlier_ratio,
                    "max_ambiguity_deg": max_ambiguity, "rival_cost_ratio": rival_cost_ratio, "min_parallax_px": min_parallax,
                    "min_crop_fraction": min_crop, "max_aspect_distortion": max_aspect_distortion},
+        "shards": {"compression": compression},
     })
     K = sources.parse_intrinsics_option(intrinsics) if intrinsics else None
     dist = sources.parse_distortion_option(distortion) if distortion else None

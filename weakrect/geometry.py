@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from . import colmap_adapter
 from .config import require
@@ -18,12 +17,39 @@ from .config import require
 
 def so3_exp(rotvec: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) of a Rodrigues vector (3,), radians."""
-    return Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix()
+    v = np.asarray(rotvec, dtype=np.float64).reshape(3)
+    theta = float(np.linalg.norm(v))
+    Kx = skew(v)
+    if theta < 1e-8:  # Taylor terms; exact to double precision here
+        return np.eye(3) + Kx + 0.5 * (Kx @ Kx)
+    a = np.sin(theta) / theta
+    b = 2.0 * (np.sin(0.5 * theta) / theta) ** 2  # (1 - cos) / theta^2 without cancellation
+    return np.eye(3) + a * Kx + b * (Kx @ Kx)
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rodrigues vector (3,), radians, of a rotation matrix (3, 3)."""
-    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec()
+    """Rodrigues vector (3,), radians, of a rotation matrix (3, 3) (via a unit quaternion: stable
+    near 0 and near pi)."""
+    m = np.asarray(R, dtype=np.float64)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    i = int(np.argmax([m[0, 0], m[1, 1], m[2, 2], trace]))
+    q = np.empty(4)  # x, y, z, w
+    if i == 3:
+        q[:3] = m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]
+        q[3] = 1.0 + trace
+    else:
+        j, k = (i + 1) % 3, (i + 2) % 3
+        q[i] = 1.0 - trace + 2.0 * m[i, i]
+        q[j] = m[j, i] + m[i, j]
+        q[k] = m[k, i] + m[i, k]
+        q[3] = m[k, j] - m[j, k]
+    q /= np.linalg.norm(q)
+    if q[3] < 0:
+        q = -q
+    s = float(np.linalg.norm(q[:3]))
+    angle = 2.0 * np.arctan2(s, q[3])
+    scale = angle / s if s > 1e-12 else 2.0 / q[3]  # small angles: angle / sin(angle / 2) -> 2
+    return scale * q[:3]
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
@@ -131,6 +157,7 @@ class PoseConfig:
     confidence: float = 0.9999
     refine: bool = True  # non-linear refinement on all inliers, then on the tight ones, after LO-RANSAC
     ransac_max_points: int = 500  # RANSAC runs on a seeded subset of this many matches (0 = all)
+    refine_max_points: int = 1000  # the first refinement uses a seeded subset of this many inliers (0 = all)
     seed: int = 0
 
     def validate(self) -> None:
@@ -138,6 +165,7 @@ class PoseConfig:
         require(1 <= self.min_num_trials <= self.max_num_trials, "pose needs 1 <= min_num_trials <= max_num_trials")
         require(0 < self.confidence < 1, "pose confidence must be in (0, 1)")
         require(self.ransac_max_points == 0 or self.ransac_max_points >= 20, "ransac_max_points must be 0 or >= 20")
+        require(self.refine_max_points == 0 or self.refine_max_points >= 20, "refine_max_points must be 0 or >= 20")
 
 
 @dataclass
@@ -157,9 +185,10 @@ def estimate_pose(
     """Relative pose of a pair from undistorted pixel correspondences (N, 2); None when it fails.
 
     ``seed`` is mixed with ``config.seed`` so each pair gets its own reproducible RANSAC stream.
-    LO-RANSAC runs on at most ``ransac_max_points`` matches; the pose is then refined on every
-    inlier, and again on the matches within three robust standard deviations of the inliers'
-    residuals. Inliers are recounted against the final pose with the RANSAC threshold.
+    LO-RANSAC runs on at most ``ransac_max_points`` matches; the pose is then refined on the
+    inliers (at most ``refine_max_points`` of them), and again on all the matches within three
+    robust standard deviations of the inliers' residuals. Inliers are recounted against the final
+    pose with the RANSAC threshold.
     """
     if len(points0) < 5:
         return None
@@ -178,12 +207,17 @@ def estimate_pose(
     R, t = result.R, result.t
     err = sampson_error_px(points0, points1, K, R, t)
     if config.refine:
-        # First on all RANSAC inliers, then on the matches within 3 sigma of the inliers' own noise
+        # First on the RANSAC inliers, then on the matches within 3 sigma of the inliers' own noise
         # level: the fixed RANSAC threshold admits coarse-scale keypoints whose error is several
         # times the typical one.
         for pass_ in range(2):
             inliers = err <= config.max_error_px
             mask = inliers
+            if pass_ == 0 and config.refine_max_points and inliers.sum() > config.refine_max_points:
+                # a subset gives the second pass a good enough pose to pick the tight matches from
+                chosen = np.random.default_rng(stream).choice(np.flatnonzero(inliers), config.refine_max_points, replace=False)
+                mask = np.zeros(len(err), dtype=bool)
+                mask[chosen] = True
             if pass_ == 1:
                 sigma = 1.4826 * float(np.median(err[inliers]))
                 mask = err <= min(config.max_error_px, 3.0 * sigma)

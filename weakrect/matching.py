@@ -58,8 +58,8 @@ class Features:
         """cv2.KeyPoint objects, built once (GMS needs them)."""
         if self._keypoints is None:
             self._keypoints = [
-                cv2.KeyPoint(float(x), float(y), float(s), float(a), float(r))
-                for (x, y), s, a, r in zip(self.points, self.sizes, self.angles, self.responses)
+                cv2.KeyPoint(x, y, s, a, r)
+                for (x, y), s, a, r in zip(self.points.tolist(), self.sizes.tolist(), self.angles.tolist(), self.responses.tolist())
             ]
         return self._keypoints
 
@@ -111,33 +111,52 @@ def extract_features(gray: np.ndarray, config: MatchingConfig) -> Features:
     )
 
 
+_BLOCK_ROWS = 256  # rows of the distance matrix computed at a time: a block stays in cache
+
+
 def ratio_test_matches(f0: Features, f1: Features, ratio: float) -> np.ndarray:
-    """Indices (M, 2) of matches passing the 2-NN ratio test, nearest neighbours by one matrix product.
+    """Indices (M, 2) of matches passing the 2-NN ratio test, nearest neighbours by matrix products.
 
     Squared distances are ``|a|^2 + |b|^2 - 2 a.b``; per row only ``|b|^2 - 2 a.b`` decides the
     order, so the two nearest are found on that (two argmin passes, cheaper than a partition) and
-    ``|a|^2`` is added to those two alone. A match is kept when its nearest distance is below
-    ``ratio`` times the second nearest (Lowe's test on distances).
+    ``|a|^2`` is added to those two alone. The matrix is made a block of rows at a time into one
+    reused buffer, which keeps it in cache instead of faulting in a fresh N x M array per pair.
+    A match is kept when its nearest distance is below ``ratio`` times the second nearest (Lowe's
+    test on distances). SIFT descriptors are whole numbers below 256, so every product and sum is
+    an exact float32 integer: the result does not depend on the BLAS or the block size.
     """
-    if len(f0) == 0 or len(f1) < 2:
+    n = len(f0)
+    if n == 0 or len(f1) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    scores = f0.descriptors @ f1.descriptors.T
-    scores *= -2.0
-    scores += f1.sq_norms[None, :]
-    rows = np.arange(len(f0))
-    nearest = np.argmin(scores, axis=1)
-    best = scores[rows, nearest] + f0.sq_norms
-    scores[rows, nearest] = np.inf
-    second = scores[rows, np.argmin(scores, axis=1)] + f0.sq_norms
+    b_t = np.ascontiguousarray(f1.descriptors.T)
+    sq1 = f1.sq_norms
+    buf = np.empty((min(_BLOCK_ROWS, n), len(f1)), dtype=np.float32)
+    nearest = np.empty(n, dtype=np.int64)
+    best = np.empty(n, dtype=np.float64)
+    second = np.empty(n, dtype=np.float64)
+    for s in range(0, n, _BLOCK_ROWS):
+        e = min(s + _BLOCK_ROWS, n)
+        scores = buf[: e - s]
+        np.matmul(f0.descriptors[s:e], b_t, out=scores)
+        scores *= -2.0
+        scores += sq1[None, :]
+        rows = np.arange(e - s)
+        j = np.argmin(scores, axis=1)
+        nearest[s:e] = j
+        best[s:e] = scores[rows, j]
+        scores[rows, j] = np.inf
+        second[s:e] = scores[rows, np.argmin(scores, axis=1)]
+    best += f0.sq_norms
+    second += f0.sq_norms
     keep = np.maximum(best, 0.0) < (ratio * ratio) * np.maximum(second, 0.0)
-    return np.column_stack([rows[keep], nearest[keep]]).astype(np.int64)
+    return np.column_stack([np.flatnonzero(keep), nearest[keep]]).astype(np.int64)
 
 
 def gms_filter(f0: Features, f1: Features, matches: np.ndarray, config: MatchingConfig) -> np.ndarray:
     """Keep the matches (M, 2) that GMS supports. Image sizes go to OpenCV as (width, height)."""
     if len(matches) == 0:
         return matches
-    dmatches = [cv2.DMatch(int(i), int(j), 0.0) for i, j in matches]
+    dmatches = [cv2.DMatch(i, j, 0.0) for i, j in matches.tolist()]
     kept = cv2.xfeatures2d.matchGMS(
         f0.image_size, f1.image_size, f0.keypoints, f1.keypoints, dmatches,
         withRotation=config.gms_with_rotation, withScale=config.gms_with_scale,

@@ -31,6 +31,7 @@ from .filters import FilterConfig
 from .geometry import PoseConfig
 from .matching import MatchingConfig
 from .rectify import RectifyConfig
+from .shards import ShardConfig
 from .sampling import SamplingConfig, Unit, key_frame_indices, work_units
 
 log = logging.getLogger("weakrect")
@@ -38,6 +39,7 @@ log = logging.getLogger("weakrect")
 RUN_FILE = ".weakrect-run.json"
 WORK_DIR = ".work"
 STAGES = ("decode", "sift", "match", "gms", "pose", "warp", "write")
+FEATURE_CHUNK = 4  # key frames per feature task
 
 
 @dataclass(frozen=True)
@@ -49,19 +51,20 @@ class PreprocessConfig:
     pose: PoseConfig = field(default_factory=PoseConfig)
     rectify: RectifyConfig = field(default_factory=RectifyConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
+    shards: ShardConfig = field(default_factory=ShardConfig)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "PreprocessConfig":
         """Strict merge of a nested dict ``{"sampling": {...}, ...}``; unknown keys are errors."""
         parts = {"sampling": SamplingConfig, "matching": MatchingConfig, "pose": PoseConfig,
-                 "rectify": RectifyConfig, "filter": FilterConfig}
+                 "rectify": RectifyConfig, "filter": FilterConfig, "shards": ShardConfig}
         unknown = sorted(set(values) - set(parts))
         if unknown:
             raise ConfigError(f"unknown config section(s): {', '.join(unknown)}")
         return cls(**{name: merge(kind, values.get(name)) for name, kind in parts.items()})
 
     def validate(self) -> None:
-        for part in (self.sampling, self.matching, self.pose, self.rectify, self.filter):
+        for part in (self.sampling, self.matching, self.pose, self.rectify, self.filter, self.shards):
             part.validate()
 
 
@@ -94,6 +97,22 @@ class UnitTask:
     feature_cache: str | None = None  # folder shared by the units of a sequence (SIFT once per key frame)
 
 
+@dataclass
+class FeatureTask:
+    """SIFT of a chunk of one sequence's key frames into its feature cache, ahead of its units.
+
+    Units that find a frame's features missing (its chunk still in flight) compute them themselves,
+    so a feature task is never a dependency, only work taken off the units.
+    """
+
+    sequence: str
+    keys: list[int]
+    key_paths: list[str]
+    image_size: tuple[int, int]
+    config: MatchingConfig
+    feature_cache: str
+
+
 # ---------------------------------------------------------------------------------------------
 # Work of one unit (runs in a worker process)
 
@@ -102,40 +121,124 @@ def _pair_seed(sequence: str, frame0: str, frame1: str) -> int:
     return zlib.crc32(f"{sequence}\0{frame0}\0{frame1}".encode()) & 0x7FFFFFFF
 
 
+def run_task(task: "UnitTask | FeatureTask") -> dict[str, Any]:
+    """Run one task of the stream (what the backends execute)."""
+    return run_features(task) if isinstance(task, FeatureTask) else run_unit(task)
+
+
+def run_features(task: FeatureTask) -> dict[str, Any]:
+    """Extract and cache the SIFT features of a chunk of key frames; returns its statistics."""
+    cv2.setNumThreads(1)
+    timings = Counter()
+    corrupt = []
+    for key, path in zip(task.keys, task.key_paths):
+        if _load_cached(task.feature_cache, key) is None and _extract(
+                task.feature_cache, key, Path(path), task.image_size, task.sequence, task.config, timings)[0] is None:
+            corrupt.append(key)
+    return {"kind": "features", "sequence": task.sequence, "frames": len(task.keys), "corrupt": corrupt,
+            "timings": dict(timings)}
+
+
+def _feature_path(cache: str, key: int) -> Path:
+    return Path(cache) / f"{key:07d}.npz"
+
+
+def _load_cached(cache: str | None, key: int) -> matching.Features | None:
+    if cache:
+        path = _feature_path(cache, key)
+        if path.is_file():
+            try:
+                return matching.load_features(path)
+            except (OSError, ValueError, KeyError, EOFError):
+                pass  # a damaged cache entry is recomputed
+    return None
+
+
+def _check_size(path: Path, size: tuple[int, int], expected: tuple[int, int], sequence: str) -> None:
+    if any(expected) and tuple(size) != tuple(expected):
+        raise InputError(
+            f"frame {path} is {size[0]}x{size[1]}, but the sequence {sequence!r} has "
+            f"{expected[0]}x{expected[1]} frames (mixed frame sizes)")
+
+
+def _extract(cache: str | None, key: int, path: Path, image_size: tuple[int, int], sequence: str,
+             config: MatchingConfig, timings: Counter) -> tuple[matching.Features | None, np.ndarray | None]:
+    """Decode a key frame and run SIFT on it, caching the features; (None, None) for a corrupt frame."""
+    t0 = time.perf_counter()
+    image = sources.read_frame(path)
+    timings["decode"] += time.perf_counter() - t0
+    if image is None:
+        return None, None
+    _check_size(path, (image.shape[1], image.shape[0]), image_size, sequence)
+    t0 = time.perf_counter()
+    features = matching.extract_features(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), config)
+    timings["sift"] += time.perf_counter() - t0
+    if cache:
+        Path(cache).mkdir(parents=True, exist_ok=True)
+        matching.save_features(_feature_path(cache, key), features)
+    return features, image
+
+
+class _Frames:
+    """A unit's key frames: features from the cache (or extracted), images decoded only when a pair
+    reaches the warp."""
+
+    def __init__(self, task: UnitTask, timings: Counter) -> None:
+        self.task, self.timings = task, timings
+        self.features: dict[int, matching.Features | None] = {}
+        self.images: dict[int, np.ndarray | None] = {}
+        self.corrupt: set[str] = set()
+
+    def feature(self, key: int) -> matching.Features | None:
+        if key not in self.features:
+            task = self.task
+            path = Path(task.key_paths[key])
+            features = _load_cached(task.feature_cache, key)
+            if features is not None:
+                if not any(task.image_size):  # no key frame header was readable
+                    task.image_size = features.image_size
+                _check_size(path, features.image_size, task.image_size, task.unit.sequence)
+            else:
+                features, image = _extract(task.feature_cache, key, path, task.image_size, task.unit.sequence,
+                                           task.config.matching, self.timings)
+                if image is not None:
+                    self.images[key] = image
+                    if not any(task.image_size):
+                        task.image_size = features.image_size
+            if features is None:
+                self.corrupt.add(task.key_names[key])
+            self.features[key] = features
+        return self.features[key]
+
+    def image(self, key: int) -> np.ndarray | None:
+        if key not in self.images:
+            t0 = time.perf_counter()
+            image = sources.read_frame(Path(self.task.key_paths[key]))
+            self.timings["decode"] += time.perf_counter() - t0
+            if image is None:
+                self.corrupt.add(self.task.key_names[key])
+            else:
+                _check_size(Path(self.task.key_paths[key]), (image.shape[1], image.shape[0]), self.task.image_size,
+                            self.task.unit.sequence)
+            self.images[key] = image
+        return self.images[key]
+
+
 def run_unit(task: UnitTask) -> dict[str, Any]:
     """Process one unit and write its shard; returns the unit's statistics (JSON-ready)."""
-    cv2.setNumThreads(1)  # parallelism comes from joblib, one unit per worker
-    cfg = task.config
+    cv2.setNumThreads(1)  # parallelism comes from joblib, one task per worker
     timings = Counter()
     unit = task.unit
-    images: dict[int, np.ndarray | None] = {}
-    feats: dict[int, matching.Features] = {}
-    corrupt: list[str] = []
+    frames = _Frames(task, timings)
     for key in unit.keys:
-        t0 = time.perf_counter()
-        image = sources.read_frame(Path(task.key_paths[key]))
-        timings["decode"] += time.perf_counter() - t0
-        if image is not None and not any(task.image_size):  # no key frame header was readable
-            task.image_size = (image.shape[1], image.shape[0])
-        if image is not None and (image.shape[1], image.shape[0]) != tuple(task.image_size):
-            raise InputError(
-                f"frame {task.key_paths[key]} is {image.shape[1]}x{image.shape[0]}, but the sequence "
-                f"{unit.sequence!r} has {task.image_size[0]}x{task.image_size[1]} frames (mixed frame sizes)")
-        images[key] = image
-        if image is None:
-            corrupt.append(task.key_names[key])
-            continue
-        t0 = time.perf_counter()
-        feats[key] = _features(task, key, image)
-        timings["sift"] += time.perf_counter() - t0
-
+        frames.feature(key)
     records: list[shards.PairRecord] = []
     rejected = Counter()
     for i, j in unit.pairs:
-        if images[i] is None or images[j] is None:
+        if frames.feature(i) is None or frames.feature(j) is None:
             rejected[filters.CORRUPT_FRAME] += 1
             continue
-        record, reason = _process_pair(task, i, j, images, feats, timings)
+        record, reason = _process_pair(task, i, j, frames, timings)
         if record is None:
             rejected[reason] += 1
         else:
@@ -150,33 +253,16 @@ def run_unit(task: UnitTask) -> dict[str, Any]:
         "candidate_pairs": len(unit.pairs),
         "kept_pairs": len(records),
         "rejected": dict(sorted(rejected.items())),
-        "corrupt_frames": sorted(set(corrupt)),
+        "corrupt_frames": sorted(frames.corrupt),
     }
-    shards.write_shard(task.shard_path, records, stats)
+    shards.write_shard(task.shard_path, records, stats, task.config.shards.compression)
     timings["write"] += time.perf_counter() - t0
-    return {**stats, "shard": task.shard_rel, "timings": dict(timings), "reused": False}
+    return {**stats, "kind": "unit", "shard": task.shard_rel, "timings": dict(timings), "reused": False}
 
 
-def _features(task: UnitTask, key: int, image: np.ndarray) -> matching.Features:
-    """SIFT of a key frame, computed once and shared through the cache by the units that need it."""
-    path = None
-    if task.feature_cache:
-        path = Path(task.feature_cache) / f"{key:07d}.npz"
-        if path.is_file():
-            try:
-                return matching.load_features(path)
-            except (OSError, ValueError, KeyError):
-                pass  # a damaged cache entry is recomputed
-    features = matching.extract_features(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), task.config.matching)
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        matching.save_features(path, features)
-    return features
-
-
-def _process_pair(task: UnitTask, i: int, j: int, images, feats, timings) -> tuple[shards.PairRecord | None, str | None]:
+def _process_pair(task: UnitTask, i: int, j: int, frames: _Frames, timings) -> tuple[shards.PairRecord | None, str | None]:
     cfg = task.config
-    f0, f1 = feats[i], feats[j]
+    f0, f1 = frames.feature(i), frames.feature(j)
     t0 = time.perf_counter()
     m = matching.ratio_test_matches(f0, f1, cfg.matching.ratio)
     t1 = time.perf_counter()
@@ -211,7 +297,11 @@ def _process_pair(task: UnitTask, i: int, j: int, images, feats, timings) -> tup
     if reason:
         timings["warp"] += time.perf_counter() - t0
         return None, reason
-    out = rectify.rectify_pair(images[i], images[j], K, dist, R0, R1, plan, cfg.rectify)
+    image0, image1 = frames.image(i), frames.image(j)
+    if image0 is None or image1 is None:  # decoded for SIFT earlier, unreadable now
+        timings["warp"] += time.perf_counter() - t0
+        return None, filters.CORRUPT_FRAME
+    out = rectify.rectify_pair(image0, image1, K, dist, R0, R1, plan, cfg.rectify)
     timings["warp"] += time.perf_counter() - t0
     record = shards.PairRecord(
         image0=out.image0, image1=out.image1, K=out.K, R=pose.R, t=pose.t, R0=R0, R1=R1,
@@ -355,7 +445,8 @@ def preprocess(
 ) -> dict[str, Any]:
     """Run the whole pipeline; returns the manifest (also written to OUTPUT/manifest.json).
 
-    ``progress(event, **info)`` is called with events ``plan``, ``video``, ``unit`` and ``done``.
+    ``progress(event, **info)`` is called with events ``plan``, ``video``, ``features``, ``unit`` and
+    ``done``.
     Raises InputError/ConfigError for bad input before anything is written.
     """
     config = config or PreprocessConfig()
@@ -378,11 +469,14 @@ def preprocess(
         if plan.sequence.kind == "video":
             _cache_video(plan, config.sampling.every, out / WORK_DIR / "frames" / _safe_name(plan.sequence.name), progress)
 
-    tasks, reused, warnings = [], [], []
+    tasks: list[UnitTask | FeatureTask] = []
+    reused, warnings = [], []
     seq_units: dict[str, list[str]] = {}
     for plan in plans:
         name = plan.sequence.name
         seq_units[name] = []
+        cache = str(out / WORK_DIR / "features" / _safe_name(name))
+        pending: list[UnitTask] = []
         units = work_units(name, len(plan.key_names), config.sampling)
         if not units:
             plan.skipped = f"too short to form a pair ({len(plan.key_names)} key frame(s) at --every {config.sampling.every})"
@@ -401,21 +495,37 @@ def preprocess(
                     reused.append({**attrs, "shard": rel, "timings": {}, "reused": True})
                     continue
                 path.unlink()
-            tasks.append(UnitTask(unit, plan.key_names, [str(p) for p in plan.key_paths], plan.image_size or (0, 0),
-                                  plan.sequence.K, plan.sequence.distortion, config, str(path), rel, fp,
-                                  str(out / WORK_DIR / "features" / _safe_name(name))))
+            pending.append(UnitTask(unit, plan.key_names, [str(p) for p in plan.key_paths], plan.image_size or (0, 0),
+                                    plan.sequence.K, plan.sequence.distortion, config, str(path), rel, fp, cache))
+        # SIFT once per key frame, in chunks ahead of the sequence's units (resumed runs keep the cache)
+        needed = sorted({k for t in pending for k in t.unit.keys if not _feature_path(cache, k).is_file()})
+        for c in range(0, len(needed), FEATURE_CHUNK):
+            keys = needed[c:c + FEATURE_CHUNK]
+            tasks.append(FeatureTask(name, keys, [str(plan.key_paths[k]) for k in keys], plan.image_size or (0, 0),
+                                     config.matching, cache))
+        tasks.extend(pending)
     for w in warnings:
         log.warning(w)
-    total_pairs = sum(len(t.unit.pairs) for t in tasks) + sum(r["candidate_pairs"] for r in reused)
-    progress("plan", units=len(tasks) + len(reused), reused_units=len(reused), pairs=total_pairs,
-             reused_pairs=sum(r["candidate_pairs"] for r in reused), sequences=len(plans))
+    units = [t for t in tasks if isinstance(t, UnitTask)]
+    total_pairs = sum(len(t.unit.pairs) for t in units) + sum(r["candidate_pairs"] for r in reused)
+    progress("plan", units=len(units) + len(reused), reused_units=len(reused), pairs=total_pairs,
+             reused_pairs=sum(r["candidate_pairs"] for r in reused), sequences=len(plans),
+             feature_frames=sum(len(t.keys) for t in tasks if isinstance(t, FeatureTask)))
 
     results = list(reused)
+    in_flight = Counter(t.unit.sequence if isinstance(t, UnitTask) else t.sequence for t in tasks)
     for result in _run_tasks(tasks, jobs, backend, scheduler):
-        for frame in result["corrupt_frames"]:
-            log.warning("corrupt or unreadable frame skipped: %s/%s", result["sequence"], frame)
-        results.append(result)
-        progress("unit", **result)
+        if result["kind"] == "features":
+            progress("features", **result)
+        else:
+            for frame in result["corrupt_frames"]:
+                log.warning("corrupt or unreadable frame skipped: %s/%s", result["sequence"], frame)
+            results.append(result)
+            progress("unit", **result)
+        in_flight[result["sequence"]] -= 1
+        if not in_flight[result["sequence"]]:  # a finished sequence's caches are not needed again
+            for kind in ("features", "frames"):
+                shutil.rmtree(out / WORK_DIR / kind / _safe_name(result["sequence"]), ignore_errors=True)
 
     manifest = _manifest(out, plans, results, seq_units, config, fp, intrinsics, distortion, jobs, backend,
                          scheduler, overwrite, input_path)
@@ -425,12 +535,13 @@ def preprocess(
     return manifest
 
 
-def _run_tasks(tasks: list[UnitTask], jobs: int, backend: str, scheduler: str | None):
+def _run_tasks(tasks: list[UnitTask | FeatureTask], jobs: int, backend: str, scheduler: str | None):
+    """Run the tasks in order of submission, yielding results as they finish."""
     if not tasks:
         return
     if backend == "sequential" or (jobs == 1 and backend == "loky"):
         for task in tasks:
-            yield run_unit(task)
+            yield run_task(task)
         return
     import joblib
 
@@ -441,11 +552,11 @@ def _run_tasks(tasks: list[UnitTask], jobs: int, backend: str, scheduler: str | 
             raise ConfigError("--backend dask needs the optional extra: pip install 'weakrect[dask]'") from exc
         with Client(scheduler) as client:  # noqa: F841 (joblib's dask backend finds the client)
             with joblib.parallel_config(backend="dask"):
-                yield from joblib.Parallel(n_jobs=-1, return_as="generator_unordered")(joblib.delayed(run_unit)(t) for t in tasks)
+                yield from joblib.Parallel(n_jobs=-1, return_as="generator_unordered")(joblib.delayed(run_task)(t) for t in tasks)
         return
     with joblib.parallel_config(backend="loky", inner_max_num_threads=1):
         yield from joblib.Parallel(n_jobs=jobs, return_as="generator_unordered", pre_dispatch="2*n_jobs")(
-            joblib.delayed(run_unit)(t) for t in tasks)
+            joblib.delayed(run_task)(t) for t in tasks)
 
 
 def _manifest(out, plans, results, seq_units, config, fp, intrinsics, distortion, jobs, backend,

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from .config import require
 
@@ -96,8 +97,8 @@ def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     """
     h, w = mask.shape
     any_col = mask.any(axis=0)
-    lo = np.where(any_col, np.argmax(mask, axis=0), h).astype(np.int64)
-    hi = np.where(any_col, h - 1 - np.argmax(mask[::-1], axis=0), -1).astype(np.int64)
+    lo = np.where(any_col, np.argmax(mask, axis=0), h).astype(np.int32)
+    hi = np.where(any_col, h - 1 - np.argmax(mask[::-1], axis=0), -1).astype(np.int32)
     gappy = np.flatnonzero(any_col & (mask.sum(axis=0) != hi - lo + 1))
     for x in gappy:  # keep the longest run of a column with gaps
         ys = np.flatnonzero(mask[:, x])
@@ -106,18 +107,27 @@ def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int] | None:
         ends = np.concatenate([breaks, [len(ys) - 1]])
         k = int(np.argmax(ends - starts))
         lo[x], hi[x] = ys[starts[k]], ys[ends[k]]
-    best, best_area = None, 0
     cols = np.flatnonzero(hi >= lo)
-    for x0 in cols:
-        lo_run = np.maximum.accumulate(lo[x0:])
-        hi_run = np.minimum.accumulate(hi[x0:])
-        heights = hi_run - lo_run + 1
-        areas = np.where(heights > 0, heights * np.arange(1, w - x0 + 1), 0)
-        k = int(np.argmax(areas))
-        if areas[k] > best_area:
-            best_area = int(areas[k])
-            best = (int(x0), int(lo_run[k]), k + 1, int(heights[k]))
-    return best
+    if len(cols) == 0:
+        return None
+    # Every (left column x0, width d + 1) at once: running max of lo and min of hi over the
+    # window, as (d, x0) arrays so the accumulations run along contiguous rows.
+    a, n = int(cols[0]), int(cols[-1]) + 1 - int(cols[0])
+    lo_run = sliding_window_view(np.concatenate([lo[a:a + n], np.full(n - 1, h, np.int32)]), n).T.copy()
+    hi_run = sliding_window_view(np.concatenate([hi[a:a + n], np.full(n - 1, -1, np.int32)]), n).T.copy()
+    np.maximum.accumulate(lo_run, axis=0, out=lo_run)
+    np.minimum.accumulate(hi_run, axis=0, out=hi_run)
+    heights = hi_run - lo_run
+    heights += 1
+    np.maximum(heights, 0, out=heights)
+    areas = heights * np.arange(1, n + 1, dtype=np.int32)[:, None]
+    best = areas.max()
+    if best <= 0:
+        return None
+    ds, xs = np.nonzero(areas == best)
+    i = np.lexsort((ds, xs))[0]  # ties: leftmost, then narrowest
+    d, x0 = int(ds[i]), int(xs[i])
+    return a + x0, int(lo_run[d, x0]), d + 1, int(heights[d, x0])
 
 
 def crop_resize_matrix(rect: tuple[int, int, int, int], out_size: tuple[int, int]) -> np.ndarray:

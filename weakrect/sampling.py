@@ -13,7 +13,7 @@ class SamplingConfig:
 
     every: int = 10  # one key frame every N source frames
     k: int = 10  # each key frame is paired with its following k key frames
-    unit_size: int = 8  # key frames anchoring one work unit (the unit of parallelism and resume)
+    unit_size: int = 4  # key frames anchoring one work unit (the unit of parallelism and resume)
 
     def validate(self) -> None:
         require(self.every >= 1, "--every must be >= 1")

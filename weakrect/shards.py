@@ -23,6 +23,7 @@ from typing import Any, Iterator
 import h5py
 import numpy as np
 
+from .config import require
 from .errors import DatasetError
 
 FORMAT = "weakrect-pairs"
@@ -34,6 +35,20 @@ PARTIAL_SUFFIX = ".partial"
 _ARRAYS = ("K", "R", "t", "R0", "R1", "H0", "H1", "K_source")
 REQUIRED_DATASETS = ("image0", "image1", "K", "R", "t", "R0", "R1")
 REQUIRED_ATTRS = ("sequence", "frame0", "frame1", "num_inliers")
+
+
+COMPRESSION = {"lzf": ("lzf", None), "gzip": ("gzip", 1), "none": (None, None)}
+
+
+@dataclass(frozen=True)
+class ShardConfig:
+    """How images are stored in the shards."""
+
+    # lzf: fast, in every h5py; gzip: level 1, readable by any HDF5 tool, a little smaller, slower
+    compression: str = "lzf"
+
+    def validate(self) -> None:
+        require(self.compression in COMPRESSION, f"compression must be one of {', '.join(COMPRESSION)}")
 
 
 @dataclass
@@ -57,12 +72,13 @@ class PairRecord:
     attrs: dict[str, Any] = field(default_factory=dict)
 
 
-def write_shard(path: str | os.PathLike, pairs: list[PairRecord], attrs: dict[str, Any]) -> None:
+def write_shard(path: str | os.PathLike, pairs: list[PairRecord], attrs: dict[str, Any], compression: str = "lzf") -> None:
     """Write ``pairs`` to ``path`` atomically: a crash never leaves a file named like a shard.
 
     ``attrs`` (JSON-ready) is stored as the root attribute ``unit`` so a resumed run can reuse the
-    unit's statistics without recomputing it.
+    unit's statistics without recomputing it. ``compression`` is a key of COMPRESSION.
     """
+    filter_, level = COMPRESSION[compression]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + PARTIAL_SUFFIX)
@@ -75,7 +91,7 @@ def write_shard(path: str | os.PathLike, pairs: list[PairRecord], attrs: dict[st
             g = root.create_group(f"{i:06d}")
             for name in ("image0", "image1"):
                 img = np.ascontiguousarray(getattr(p, name), dtype=np.uint8)
-                g.create_dataset(name, data=img, chunks=img.shape, compression="gzip", compression_opts=1)
+                g.create_dataset(name, data=img, chunks=img.shape, compression=filter_, compression_opts=level)
             for name in _ARRAYS:
                 value = getattr(p, name)
                 if value is not None:
