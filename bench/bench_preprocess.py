@@ -45,9 +45,12 @@ def gt_R(raw: Path, f0: str, f1: str) -> np.ndarray:
     return (np.linalg.inv(T1) @ T0)[:3, :3]
 
 
-def naive(raw: Path, out: Path, every: int, k: int) -> dict:
-    """The obvious per-pair pipeline: decode, SIFT both, BFMatcher knn, ratio, GMS, findEssentialMat, recoverPose."""
-    cv2.setNumThreads(1)
+def naive(raw: Path, out: Path, every: int, k: int, threads: int) -> dict:
+    """The obvious per-pair pipeline: decode, SIFT both, BFMatcher knn, ratio, GMS, findEssentialMat, recoverPose.
+
+    ``threads`` 0 leaves OpenCV's own threading as the obvious script would (every core).
+    """
+    cv2.setNumThreads(threads if threads > 0 else -1)
     names = sorted(p.name for p in raw.glob("*.color.png"))
     keys = names[::every]
     K = np.loadtxt(raw / "camera-intrinsics.txt")
@@ -148,18 +151,30 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--long", type=int, default=2000, help="frames of the long sequence for the memory check (0: skip)")
     ap.add_argument("--skip-naive", action="store_true")
+    ap.add_argument("--skip-threaded-naive", action="store_true", help="run the naive baseline on one OpenCV thread only")
+    ap.add_argument("--repeat", type=int, default=3, help="weakrect runs; the median one is reported")
     args = ap.parse_args()
     every = 10
     # Both pipelines read only the key frames, so only those are rendered; both then run at
     # --every 1 on them, which is the same work as --every 10 on the full sequence.
     raw = render(ROOT / f"keys{args.frames}", args.frames, every, all_frames=False)
     print(f"input: key frames of a {args.frames}-frame synthetic 640x480 sequence, --every {every} --k 10")
-    ours = weakrect_run(raw, ROOT / "weakrect", args.jobs, 1)
+    # this machine's speed drifts from run to run: weakrect (seconds) runs --repeat times and
+    # its median run is compared; the naive baseline runs once (minutes, so it averages itself)
+    runs = sorted((weakrect_run(raw, ROOT / "weakrect", args.jobs, 1) for _ in range(args.repeat)), key=lambda r: r["wall_s"])
+    ours = runs[len(runs) // 2]
     show(f"weakrect --jobs {args.jobs}", ours)
+    if len(runs) > 1:
+        rates = ", ".join(f"{r['pairs_per_s']:.1f}" for r in runs)
+        print(f"{'':<22} {len(runs)} runs: {rates} pairs/s (median shown)")
     if not args.skip_naive:
-        base = naive(raw, ROOT / "naive", 1, 10)
-        show("naive baseline", base)
-        print(f"speed-up: {ours['pairs_per_s'] / base['pairs_per_s']:.1f}x")
+        # The issue's baseline runs "in one process": one OpenCV thread, as weakrect's workers.
+        # The same script left to OpenCV's own threading (every core) is shown beside it.
+        for threads in (1,) if args.skip_threaded_naive else (1, 0):
+            base = naive(raw, ROOT / "naive", 1, 10, threads)
+            label = "1 OpenCV thread" if threads == 1 else "OpenCV threads"
+            show(f"naive, {label}", base)
+            print(f"speed-up over naive ({label}): {ours['pairs_per_s'] / base['pairs_per_s']:.1f}x")
     if args.long:
         keys = render(ROOT / f"keys{args.long}", args.long, every, all_frames=False)
         long = weakrect_run(keys, ROOT / "weakrect_long", args.jobs, 1)

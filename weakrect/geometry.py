@@ -82,6 +82,83 @@ def sampson_error_px(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R:
     return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
 
 
+def _sampson_parts(F: np.ndarray, x0: np.ndarray, x1: np.ndarray):
+    a = x0 @ F.T  # F x0
+    b = x1 @ F  # F^T x1
+    e = np.einsum("ij,ij->i", x1, a)
+    g = a[:, 0] ** 2 + a[:, 1] ** 2 + b[:, 0] ** 2 + b[:, 1] ** 2
+    return a, b, e, g
+
+
+def refine_pose(
+    R: np.ndarray, t: np.ndarray, points0: np.ndarray, points1: np.ndarray, K: np.ndarray,
+    max_iterations: int = 30, tolerance: float = 1e-8,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Levenberg-Marquardt refinement of (R, unit t) on the pixel Sampson error of correspondences.
+
+    Five parameters: a left rotation increment ``R <- exp(w) R`` and a step of t in the tangent
+    plane of the unit sphere. The Jacobian is analytic. Stops when the cost falls by less than
+    ``tolerance`` (relative); returns None when it cannot evaluate the error (degenerate input).
+    """
+    Kinv = np.linalg.inv(K)
+    n = len(points0)
+    x0 = np.column_stack([np.asarray(points0, np.float64), np.ones(n)])
+    x1 = np.column_stack([np.asarray(points1, np.float64), np.ones(n)])
+    R = np.array(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64) / np.linalg.norm(t)
+
+    def evaluate(R, t):
+        a, b, e, g = _sampson_parts(Kinv.T @ skew(t) @ R @ Kinv, x0, x1)
+        if not np.all(g > 0):
+            return None
+        r = e / np.sqrt(g)
+        return a, b, e, g, r, float(r @ r)
+
+    state = evaluate(R, t)
+    if state is None:
+        return None
+    lam = 1e-4
+    for _ in range(max_iterations):
+        a, b, e, g, r, cost = state
+        helper = np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        b1 = np.cross(t, helper)
+        b1 /= np.linalg.norm(b1)
+        b2 = np.cross(t, b1)
+        # dF/dp for the five parameters (the Sampson error ignores the scale of F, so the
+        # normalisation of t needs no term)
+        D = np.stack([Kinv.T @ skew(t) @ skew(axis) @ R @ Kinv for axis in np.eye(3)]
+                     + [Kinv.T @ skew(bk) @ R @ Kinv for bk in (b1, b2)])
+        da = x0 @ D.transpose(0, 2, 1)  # (5, n, 3): dF x0
+        db = x1 @ D  # dF^T x1
+        de = np.einsum("nj,knj->kn", x1, da)
+        dg = 2.0 * (a[:, 0] * da[:, :, 0] + a[:, 1] * da[:, :, 1] + b[:, 0] * db[:, :, 0] + b[:, 1] * db[:, :, 1])
+        inv_sqrt = 1.0 / np.sqrt(g)
+        J = (de * inv_sqrt - 0.5 * (e * inv_sqrt**3) * dg).T  # (n, 5)
+        H = J.T @ J
+        grad = J.T @ r
+        accepted = None
+        for _ in range(10):
+            try:
+                step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -grad)
+            except np.linalg.LinAlgError:
+                return None
+            R_new = so3_exp(step[:3]) @ R
+            t_new = t + step[3] * b1 + step[4] * b2
+            t_new /= np.linalg.norm(t_new)
+            trial = evaluate(R_new, t_new)
+            if trial is not None and np.isfinite(trial[5]) and trial[5] < cost:
+                accepted = trial
+                break
+            lam *= 10.0
+        if accepted is None:
+            break
+        R, t, state = R_new, t_new, accepted
+        lam = max(lam / 10.0, 1e-12)
+        if cost - accepted[5] < tolerance * cost:
+            break
+    return R, t
+
+
 def rotation_flow_split(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotational ``H x0 - x0`` and translational ``x1 - H x0`` flow (N, 2) px of correspondences.
 
@@ -223,8 +300,13 @@ def estimate_pose(
                 mask = err <= min(config.max_error_px, 3.0 * sigma)
             if mask.sum() < 20:
                 break
-            refined = colmap_adapter.refine_relative_pose(R, t, points0, points1, mask, K, image_size)
+            import os
+            if os.environ.get("WREF") == "colmap":
+                refined = colmap_adapter.refine_relative_pose(R, t, points0, points1, mask, K, image_size)
+                refined = None if refined is None else (refined.R, refined.t)
+            else:
+                refined = refine_pose(R, t, points0[mask], points1[mask], K)
             if refined is not None:
-                R, t = refined.R, refined.t
+                R, t = refined
                 err = sampson_error_px(points0, points1, K, R, t)
     return PoseEstimate(R=R, t=t, inlier_mask=err <= config.max_error_px)

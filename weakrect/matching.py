@@ -43,6 +43,8 @@ class Features:
     image_size: tuple[int, int]  # (width, height)
     _sq_norms: np.ndarray | None = field(default=None, repr=False)
     _keypoints: list | None = field(default=None, repr=False)
+    _query: np.ndarray | None = field(default=None, repr=False)
+    _reference: np.ndarray | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -52,6 +54,24 @@ class Features:
         if self._sq_norms is None:
             self._sq_norms = np.einsum("ij,ij->i", self.descriptors, self.descriptors)
         return self._sq_norms
+
+    @property
+    def query_matrix(self) -> np.ndarray:
+        """``[2 d, -1]`` (N, 129) float32: this frame's rows of the ratio test's score product."""
+        if self._query is None:
+            self._query = np.empty((len(self), self.descriptors.shape[1] + 1), dtype=np.float32)
+            np.multiply(self.descriptors, 2.0, out=self._query[:, :-1])
+            self._query[:, -1] = -1.0
+        return self._query
+
+    @property
+    def reference_matrix(self) -> np.ndarray:
+        """``[d^T; |d|^2]`` (129, N) float32: this frame's columns of the score product."""
+        if self._reference is None:
+            self._reference = np.empty((self.descriptors.shape[1] + 1, len(self)), dtype=np.float32)
+            self._reference[:-1] = self.descriptors.T
+            self._reference[-1] = self.sq_norms
+        return self._reference
 
     @property
     def keypoints(self) -> list:
@@ -111,25 +131,23 @@ def extract_features(gray: np.ndarray, config: MatchingConfig) -> Features:
     )
 
 
-_BLOCK_ROWS = 256  # rows of the distance matrix computed at a time: a block stays in cache
+_BLOCK_ROWS = 256  # rows of the score matrix computed at a time: a block stays in cache
 
 
 def ratio_test_matches(f0: Features, f1: Features, ratio: float) -> np.ndarray:
     """Indices (M, 2) of matches passing the 2-NN ratio test, nearest neighbours by matrix products.
 
-    Squared distances are ``|a|^2 + |b|^2 - 2 a.b``; per row only ``|b|^2 - 2 a.b`` decides the
-    order, so the two nearest are found on that (two argmin passes, cheaper than a partition) and
-    ``|a|^2`` is added to those two alone. The matrix is made a block of rows at a time into one
-    reused buffer, which keeps it in cache instead of faulting in a fresh N x M array per pair.
-    A match is kept when its nearest distance is below ``ratio`` times the second nearest (Lowe's
-    test on distances). SIFT descriptors are whole numbers below 256, so every product and sum is
-    an exact float32 integer: the result does not depend on the BLAS or the block size.
+    Squared distances are ``|a|^2 - (2 a.b - |b|^2)``, so per row the two nearest are the two
+    largest scores ``2 a.b - |b|^2``; one product of ``[2a, -1]`` with ``[b; |b|^2]`` gives them,
+    a block of rows at a time into one reused buffer that stays in cache. A match is kept when
+    its nearest distance is below ``ratio`` times the second nearest (Lowe's test on distances).
+    SIFT descriptors are whole numbers below 256, so every product and partial sum is an integer
+    below 2^24, exact in float32: the result does not depend on the BLAS or the block size.
     """
     n = len(f0)
     if n == 0 or len(f1) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    b_t = np.ascontiguousarray(f1.descriptors.T)
-    sq1 = f1.sq_norms
+    rows_aug, cols_aug = f0.query_matrix, f1.reference_matrix
     buf = np.empty((min(_BLOCK_ROWS, n), len(f1)), dtype=np.float32)
     nearest = np.empty(n, dtype=np.int64)
     best = np.empty(n, dtype=np.float64)
@@ -137,17 +155,15 @@ def ratio_test_matches(f0: Features, f1: Features, ratio: float) -> np.ndarray:
     for s in range(0, n, _BLOCK_ROWS):
         e = min(s + _BLOCK_ROWS, n)
         scores = buf[: e - s]
-        np.matmul(f0.descriptors[s:e], b_t, out=scores)
-        scores *= -2.0
-        scores += sq1[None, :]
+        np.matmul(rows_aug[s:e], cols_aug, out=scores)
         rows = np.arange(e - s)
-        j = np.argmin(scores, axis=1)
+        j = np.argmax(scores, axis=1)
         nearest[s:e] = j
         best[s:e] = scores[rows, j]
-        scores[rows, j] = np.inf
-        second[s:e] = scores[rows, np.argmin(scores, axis=1)]
-    best += f0.sq_norms
-    second += f0.sq_norms
+        scores[rows, j] = -np.inf
+        second[s:e] = scores[rows, np.argmax(scores, axis=1)]
+    best = f0.sq_norms - best  # squared distances
+    second = f0.sq_norms - second
     keep = np.maximum(best, 0.0) < (ratio * ratio) * np.maximum(second, 0.0)
     return np.column_stack([np.flatnonzero(keep), nearest[keep]]).astype(np.int64)
 

@@ -85,8 +85,8 @@ class UnitTask:
     """All a worker needs to run one unit; plain data so it pickles to any backend."""
 
     unit: Unit
-    key_names: list[str]
-    key_paths: list[str]
+    key_names: dict[int, str]  # the unit's key frames only: a task stays small however long the sequence
+    key_paths: dict[int, str]
     image_size: tuple[int, int]
     K: np.ndarray
     distortion: np.ndarray | None
@@ -250,7 +250,7 @@ def run_unit(task: UnitTask) -> dict[str, Any]:
         "sequence": unit.sequence,
         "unit": unit.index,
         "anchors": [unit.start, unit.stop],
-        "candidate_pairs": len(unit.pairs),
+        "candidate_pairs": unit.num_pairs,
         "kept_pairs": len(records),
         "rejected": dict(sorted(rejected.items())),
         "corrupt_frames": sorted(frames.corrupt),
@@ -469,21 +469,20 @@ def preprocess(
         if plan.sequence.kind == "video":
             _cache_video(plan, config.sampling.every, out / WORK_DIR / "frames" / _safe_name(plan.sequence.name), progress)
 
-    tasks: list[UnitTask | FeatureTask] = []
-    reused, warnings = [], []
+    reused, warnings, work = [], [], []
     seq_units: dict[str, list[str]] = {}
     for plan in plans:
         name = plan.sequence.name
         seq_units[name] = []
         cache = str(out / WORK_DIR / "features" / _safe_name(name))
-        pending: list[UnitTask] = []
+        pending: list[Unit] = []
         units = work_units(name, len(plan.key_names), config.sampling)
         if not units:
             plan.skipped = f"too short to form a pair ({len(plan.key_names)} key frame(s) at --every {config.sampling.every})"
             warnings.append(f"sequence {name!r} skipped: {plan.skipped}")
             continue
         for unit in units:
-            rel = f"{shards.SHARD_DIR}/{_safe_name(name)}.u{unit.index:05d}.h5"
+            rel = _shard_rel(name, unit)
             seq_units[name].append(rel)
             path = out / rel
             if path.is_file():
@@ -495,26 +494,23 @@ def preprocess(
                     reused.append({**attrs, "shard": rel, "timings": {}, "reused": True})
                     continue
                 path.unlink()
-            pending.append(UnitTask(unit, plan.key_names, [str(p) for p in plan.key_paths], plan.image_size or (0, 0),
-                                    plan.sequence.K, plan.sequence.distortion, config, str(path), rel, fp, cache))
+            pending.append(unit)
         # SIFT once per key frame, in chunks ahead of the sequence's units (resumed runs keep the cache)
-        needed = sorted({k for t in pending for k in t.unit.keys if not _feature_path(cache, k).is_file()})
-        for c in range(0, len(needed), FEATURE_CHUNK):
-            keys = needed[c:c + FEATURE_CHUNK]
-            tasks.append(FeatureTask(name, keys, [str(plan.key_paths[k]) for k in keys], plan.image_size or (0, 0),
-                                     config.matching, cache))
-        tasks.extend(pending)
+        needed = sorted({k for u in pending for k in u.keys if not _feature_path(cache, k).is_file()})
+        if pending:
+            work.append((plan, cache, pending, needed))
     for w in warnings:
         log.warning(w)
-    units = [t for t in tasks if isinstance(t, UnitTask)]
-    total_pairs = sum(len(t.unit.pairs) for t in units) + sum(r["candidate_pairs"] for r in reused)
-    progress("plan", units=len(units) + len(reused), reused_units=len(reused), pairs=total_pairs,
+    in_flight = Counter({plan.sequence.name: len(pending) + -(-len(needed) // FEATURE_CHUNK)
+                         for plan, _, pending, needed in work})
+    progress("plan", units=sum(len(p) for _, _, p, _ in work) + len(reused), reused_units=len(reused),
+             pairs=sum(u.num_pairs for _, _, p, _ in work for u in p) + sum(r["candidate_pairs"] for r in reused),
              reused_pairs=sum(r["candidate_pairs"] for r in reused), sequences=len(plans),
-             feature_frames=sum(len(t.keys) for t in tasks if isinstance(t, FeatureTask)))
+             feature_frames=sum(len(n) for *_, n in work))
+    tasks = _task_stream(out, work, config, fp)  # made as the backend asks for them: a long input's plan stays small
 
     results = list(reused)
-    in_flight = Counter(t.unit.sequence if isinstance(t, UnitTask) else t.sequence for t in tasks)
-    for result in _run_tasks(tasks, jobs, backend, scheduler):
+    for result in _run_tasks(tasks, sum(in_flight.values()), jobs, backend, scheduler):
         if result["kind"] == "features":
             progress("features", **result)
         else:
@@ -535,9 +531,26 @@ def preprocess(
     return manifest
 
 
-def _run_tasks(tasks: list[UnitTask | FeatureTask], jobs: int, backend: str, scheduler: str | None):
-    """Run the tasks in order of submission, yielding results as they finish."""
-    if not tasks:
+def _shard_rel(sequence: str, unit: Unit) -> str:
+    return f"{shards.SHARD_DIR}/{_safe_name(sequence)}.u{unit.index:05d}.h5"
+
+
+def _task_stream(out: Path, work, config: PreprocessConfig, fp: str):
+    """Each sequence's feature tasks, then its unit tasks, one at a time."""
+    for plan, cache, pending, needed in work:
+        name, size = plan.sequence.name, plan.image_size or (0, 0)
+        for c in range(0, len(needed), FEATURE_CHUNK):
+            keys = needed[c:c + FEATURE_CHUNK]
+            yield FeatureTask(name, keys, [str(plan.key_paths[k]) for k in keys], size, config.matching, cache)
+        for unit in pending:
+            rel = _shard_rel(name, unit)
+            yield UnitTask(unit, {k: plan.key_names[k] for k in unit.keys}, {k: str(plan.key_paths[k]) for k in unit.keys},
+                           size, plan.sequence.K, plan.sequence.distortion, config, str(out / rel), rel, fp, cache)
+
+
+def _run_tasks(tasks, count: int, jobs: int, backend: str, scheduler: str | None):
+    """Run ``count`` tasks from the iterable in order of submission, yielding results as they finish."""
+    if not count:
         return
     if backend == "sequential" or (jobs == 1 and backend == "loky"):
         for task in tasks:

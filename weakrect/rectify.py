@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
 from .config import require
 
@@ -110,24 +109,39 @@ def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     cols = np.flatnonzero(hi >= lo)
     if len(cols) == 0:
         return None
-    # Every (left column x0, width d + 1) at once: running max of lo and min of hi over the
-    # window, as (d, x0) arrays so the accumulations run along contiguous rows.
     a, n = int(cols[0]), int(cols[-1]) + 1 - int(cols[0])
-    lo_run = sliding_window_view(np.concatenate([lo[a:a + n], np.full(n - 1, h, np.int32)]), n).T.copy()
-    hi_run = sliding_window_view(np.concatenate([hi[a:a + n], np.full(n - 1, -1, np.int32)]), n).T.copy()
-    np.maximum.accumulate(lo_run, axis=0, out=lo_run)
-    np.minimum.accumulate(hi_run, axis=0, out=hi_run)
-    heights = hi_run - lo_run
-    heights += 1
-    np.maximum(heights, 0, out=heights)
-    areas = heights * np.arange(1, n + 1, dtype=np.int32)[:, None]
-    best = areas.max()
-    if best <= 0:
+    lo, hi = lo[a:a + n], hi[a:a + n]
+    # Sparse tables: the max of lo and min of hi over any window in O(1).
+    lo_levels, hi_levels = [lo], [hi]
+    while 2 ** len(lo_levels) <= n:
+        half = 2 ** (len(lo_levels) - 1)
+        lo_levels.append(np.maximum(lo_levels[-1][:-half], lo_levels[-1][half:]))
+        hi_levels.append(np.minimum(hi_levels[-1][:-half], hi_levels[-1][half:]))
+
+    def best_for_widths(widths: np.ndarray):
+        """Best (area, x0, width, y0, height) over every left column, for each width (d+1 = widths)."""
+        best = (0, 0, 0, 0, 0)
+        for w in widths.tolist():
+            level = w.bit_length() - 1
+            span = 2 ** level
+            top = np.maximum(lo_levels[level][: n - w + 1], lo_levels[level][w - span:])
+            bottom = np.minimum(hi_levels[level][: n - w + 1], hi_levels[level][w - span:])
+            heights = bottom - top + 1
+            x0 = int(np.argmax(heights))
+            area = int(heights[x0]) * w
+            if area > best[0] or (area == best[0] and area > 0 and (x0, w) < (best[1], best[2])):
+                best = (area, x0, w, int(top[x0]), int(heights[x0]))
+        return best
+
+    # A feasible area from a coarse set of widths bounds the width of the optimum from below
+    # (width >= area / tallest column), so only those widths are searched exhaustively.
+    coarse = best_for_widths(np.unique(np.linspace(1, n, min(n, 24)).astype(int)))
+    tallest = int((hi - lo + 1).max())
+    min_width = max(1, -(-coarse[0] // tallest))  # ceil
+    area, x0, w, y0, height = best_for_widths(np.arange(min_width, n + 1))
+    if area <= 0:
         return None
-    ds, xs = np.nonzero(areas == best)
-    i = np.lexsort((ds, xs))[0]  # ties: leftmost, then narrowest
-    d, x0 = int(ds[i]), int(xs[i])
-    return a + x0, int(lo_run[d, x0]), d + 1, int(heights[d, x0])
+    return a + x0, y0, w, height
 
 
 def crop_resize_matrix(rect: tuple[int, int, int, int], out_size: tuple[int, int]) -> np.ndarray:

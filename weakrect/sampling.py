@@ -34,18 +34,30 @@ def candidate_pairs(num_keys: int, k: int, anchors: range | None = None) -> list
 
 @dataclass(frozen=True)
 class Unit:
-    """A bounded run of anchor key frames [start, stop) of one sequence with their candidate pairs."""
+    """A bounded run of anchor key frames [start, stop) of one sequence with their candidate pairs.
+
+    Only the bounds are stored (pairs and keys are derived), so a plan of a very long input stays small.
+    """
 
     sequence: str
     index: int
     start: int
     stop: int
-    pairs: tuple[tuple[int, int], ...]
+    num_keys: int  # key frames of the whole sequence
+    k: int
+
+    @property
+    def pairs(self) -> list[tuple[int, int]]:
+        return candidate_pairs(self.num_keys, self.k, range(self.start, self.stop))
+
+    @property
+    def num_pairs(self) -> int:
+        return sum(min(self.k, self.num_keys - 1 - i) for i in range(self.start, self.stop))
 
     @property
     def keys(self) -> list[int]:
         """Every key-frame index the unit reads (its anchors and their partners)."""
-        return sorted({i for p in self.pairs for i in p})
+        return list(range(self.start, min(self.stop - 1 + self.k, self.num_keys - 1) + 1))
 
 
 def work_units(sequence: str, num_keys: int, config: SamplingConfig) -> list[Unit]:
@@ -53,7 +65,7 @@ def work_units(sequence: str, num_keys: int, config: SamplingConfig) -> list[Uni
     units = []
     for n, start in enumerate(range(0, max(num_keys - 1, 0), config.unit_size)):
         stop = min(start + config.unit_size, num_keys)
-        pairs = candidate_pairs(num_keys, config.k, range(start, stop))
-        if pairs:
-            units.append(Unit(sequence, n, start, stop, tuple(pairs)))
+        unit = Unit(sequence, n, start, stop, num_keys, config.k)
+        if unit.num_pairs:
+            units.append(unit)
     return units
