@@ -65,6 +65,31 @@ def test_sampson_zero_on_exact_geometry_and_parallax():
     assert np.median(geometry.rotation_removed_parallax_px(p0, p1, K, R)) > 3
 
 
+def test_refine_pose_reaches_colmaps_optimum():
+    """The Levenberg-Marquardt refinement lands where COLMAP's own refinement does, from a perturbed start."""
+    from weakrect import colmap_adapter
+
+    rng = np.random.default_rng(5)
+    for n in (60, 1500):
+        K, R, t, p0, p1, _ = _two_view(rng, n)
+        p0 = p0 + rng.normal(0, 0.5, p0.shape)
+        p1 = p1 + rng.normal(0, 0.5, p1.shape)
+        R_start = geometry.so3_exp(rng.normal(0, 0.01, 3)) @ R
+        t_start = t / np.linalg.norm(t) + rng.normal(0, 0.05, 3)
+        ours = geometry.refine_pose(R_start, t_start, p0, p1, K)
+        theirs = colmap_adapter.refine_relative_pose(R_start, t_start, p0, p1, np.ones(n, bool), K, (640, 480))
+        assert ours is not None and theirs is not None
+        cost = lambda R_, t_: float(np.square(geometry.sampson_error_px(p0, p1, K, R_, t_)).sum())  # noqa: E731
+        # same minimum of the Sampson cost (COLMAP's tangent-space form differs from pixels by a hair)
+        assert cost(*ours) <= cost(theirs.R, theirs.t) * (1 + 1e-4)
+        assert geometry.rotation_angle_deg(ours[0] @ theirs.R.T) < 2e-3
+        assert np.degrees(np.arccos(min(1.0, ours[1] @ theirs.t))) < 0.05
+        assert cost(*ours) < 0.1 * cost(R_start, t_start / np.linalg.norm(t_start))
+    # a start without translation has no epipolar geometry: refused, not a NaN pose
+    with np.errstate(invalid="ignore", divide="ignore"):
+        assert geometry.refine_pose(R, np.zeros(3), p0, p1, K) is None
+
+
 def test_estimate_pose_recovers_rotation_with_outliers():
     rng = np.random.default_rng(2)
     K, R, t, p0, p1, _ = _two_view(rng, 400)

@@ -145,6 +145,7 @@ class _Progress:
         self.quiet = quiet
         self.start = time.monotonic()
         self.total = self.done = self.kept = self.units = self.units_done = 0
+        self.frames = self.frames_done = 0
         self.tty = sys.stderr.isatty()
         self.last = 0.0
 
@@ -152,12 +153,16 @@ class _Progress:
         if event == "plan":
             self.total, self.done, self.units = info["pairs"], info["reused_pairs"], info["units"]
             self.units_done = info["reused_units"]
+            self.frames = info.get("feature_frames", 0)
             if info["reused_units"]:
                 log.info("resuming: %d of %d units already done", info["reused_units"], info["units"])
             self.start = time.monotonic()
             self.base = self.done
         elif event == "video":
             self._line(f"decoding video {info['sequence']}: {info['frames']} frames", force=False)
+        elif event == "features":
+            self.frames_done += info["frames"]
+            self._line(f"SIFT on key frames {self.frames_done}/{self.frames}  (pairs {self.done}/{self.total})", force=False)
         elif event == "unit":
             self.done += info["candidate_pairs"]
             self.kept += info["kept_pairs"]

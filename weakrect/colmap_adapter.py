@@ -38,9 +38,8 @@ def estimate_relative_pose(
     max_num_trials: int,
     confidence: float,
     seed: int,
-    refine: bool,
 ) -> RelativePose | None:
-    """Five-point LO-RANSAC essential matrix with the cheirality check, optionally refined.
+    """Five-point LO-RANSAC essential matrix with the cheirality check (no final refinement).
 
     points0, points1: (N, 2) float64 undistorted pixel coordinates (OpenCV convention) of the same
     pinhole camera ``K``; image_size is (width, height). Returns None when estimation fails.
@@ -63,8 +62,6 @@ def estimate_relative_pose(
         return None
     pose = result["cam2_from_cam1"]
     mask = np.asarray(result["inlier_mask"], dtype=bool).reshape(-1)
-    if refine:
-        pose = _refine(pose, camera, p0, p1, mask) or pose
     return _to_relative_pose(pose, mask)
 
 
@@ -72,7 +69,10 @@ def refine_relative_pose(
     R: np.ndarray, t: np.ndarray, points0: np.ndarray, points1: np.ndarray, inlier_mask: np.ndarray,
     K: np.ndarray, image_size: tuple[int, int],
 ) -> RelativePose | None:
-    """Non-linear refinement (tangent Sampson error) of a pose (R, t) over the masked correspondences."""
+    """Non-linear refinement (tangent Sampson error) of a pose (R, t) over the masked correspondences.
+
+    The pipeline refines with geometry.refine_pose; this is COLMAP's own, which the tests hold it to.
+    """
     camera = _camera(K, *image_size)
     start = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(R, np.float64)), np.asarray(t, np.float64).reshape(3))
     mask = np.asarray(inlier_mask, dtype=bool).reshape(-1)

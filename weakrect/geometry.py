@@ -277,7 +277,7 @@ def estimate_pose(
     result = colmap_adapter.estimate_relative_pose(
         points0[sample], points1[sample], K, image_size,
         max_error_px=config.max_error_px, min_num_trials=config.min_num_trials,
-        max_num_trials=config.max_num_trials, confidence=config.confidence, seed=stream, refine=False,
+        max_num_trials=config.max_num_trials, confidence=config.confidence, seed=stream,
     )
     if result is None:
         return None
@@ -300,12 +300,7 @@ def estimate_pose(
                 mask = err <= min(config.max_error_px, 3.0 * sigma)
             if mask.sum() < 20:
                 break
-            import os
-            if os.environ.get("WREF") == "colmap":
-                refined = colmap_adapter.refine_relative_pose(R, t, points0, points1, mask, K, image_size)
-                refined = None if refined is None else (refined.R, refined.t)
-            else:
-                refined = refine_pose(R, t, points0[mask], points1[mask], K)
+            refined = refine_pose(R, t, points0[mask], points1[mask], K)
             if refined is not None:
                 R, t = refined
                 err = sampson_error_px(points0, points1, K, R, t)
