@@ -125,7 +125,7 @@ def weakrect_run(raw: Path, out: Path, jobs: int, every: int) -> dict:
         "w = time.perf_counter() - s\n"
         "from joblib.externals.loky import get_reusable_executor; get_reusable_executor().shutdown(wait=True)  # reap the workers: their peak counts\n"
         "peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024\n"
-        "print(json.dumps({'pairs': m['totals']['candidate_pairs'], 'kept': m['num_pairs'], 'wall_s': w, 'pairs_per_s': m['totals']['candidate_pairs'] / w, 'timings': dict(t), 'peak_rss_mb': peak}))\n"
+        "print(json.dumps({'pairs': m['totals']['candidate_pairs'], 'kept': m['num_pairs'], 'wall_s': w, 'pairs_per_s': m['totals']['candidate_pairs'] / w, 'timings': dict(t), 'peak_rss_mb': peak, 'matcher': m['options']['matcher']}))\n"
     )
     result = json.loads(subprocess.check_output([sys.executable, "-c", code]).decode().strip().splitlines()[-1])
     errors = []
@@ -142,7 +142,7 @@ def show(name: str, r: dict) -> None:
     acc = "n/a" if r["residual_deg_mean"] is None else f"{r['residual_deg_mean']:.3f} deg"
     print(f"{name:<22} {r['pairs']:>5} pairs  kept {r['kept']:>4}  {r['wall_s']:7.1f} s  {r['pairs_per_s']:6.2f} pairs/s  "
           f"peak {r['peak_rss_mb']:6.0f} MB  residual {acc}")
-    print(f"{'':<22} stage time (summed over workers): {stages}")
+    print(f"{'':<22} stage time (summed over workers): {stages}" + (f"  [matcher {r['matcher']}]" if "matcher" in r else ""))
 
 
 def main() -> int:

@@ -1,5 +1,6 @@
 import cv2
 import numpy as np
+import pytest
 
 from weakrect import matching, synthetic
 
@@ -53,6 +54,23 @@ def test_ratio_test_is_exact_across_blocks():
     keep = best < 0.8**2 * second
     expected = np.column_stack([rows[keep], nearest[keep]])
     np.testing.assert_array_equal(matching.ratio_test_matches(f0, f1, 0.8), expected)
+
+
+def test_int8_engine_gives_the_float32_matches_exactly():
+    engine = matching.int8_engine()
+    if engine is None:
+        pytest.skip("torch's oneDNN int8 product is not available or failed its self-test on this machine")
+    K, a, b, *_ = _render_pair(640, 480)
+    cfg = matching.MatchingConfig()
+    f0 = matching.extract_features(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cfg)
+    f1 = matching.extract_features(cv2.cvtColor(b, cv2.COLOR_RGB2GRAY), cfg)
+    assert len(f0) > 2 * matching._BLOCK_ROWS and len(f1) % engine.PAD  # ragged blocks and padded columns
+    for x, y in ((f0, f1), (f1, f0)):
+        got = engine.nearest_two(x, y)
+        expected = matching._nearest_two_float32(x, y)
+        for g, e in zip(got, expected):
+            np.testing.assert_array_equal(g, e)
+        np.testing.assert_array_equal(matching.ratio_test_matches(x, y, 0.8, "int8"), matching.ratio_test_matches(x, y, 0.8))
 
 
 def test_gms_on_non_square_images_keeps_correct_matches():

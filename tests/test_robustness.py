@@ -68,6 +68,16 @@ def test_interrupt_then_resume_equals_uninterrupted(small_synthetic, reference, 
     assert not (out / ".work").exists()
 
 
+def test_int8_matcher_writes_the_same_dataset(small_synthetic, reference, tmp_path):
+    from weakrect import matching
+
+    if matching.int8_engine() is None:
+        pytest.skip("torch's oneDNN int8 product is not available or failed its self-test on this machine")
+    manifest = preprocess(small_synthetic["dir"], tmp_path / "ds", PreprocessConfig.from_dict(FAST), matcher="int8")
+    assert manifest["options"]["matcher"] == "int8"
+    assert pairs_of(tmp_path / "ds") == reference[1]
+
+
 def test_compression_choices_store_the_same_pixels(small_synthetic, reference, tmp_path):
     for choice in ("gzip", "none"):
         out = tmp_path / choice

@@ -101,6 +101,9 @@ S, M, P, R, F = SamplingConfig(), MatchingConfig(), PoseConfig(), RectifyConfig(
 @click.option("--min-crop", default=F.min_crop_fraction, help="Reject pairs whose overlap crop keeps less of the frame area.")
 @click.option("--max-aspect-distortion", default=F.max_aspect_distortion, help="Reject pairs whose crop must be stretched more than this to fit --size.")
 @click.option("--jobs", "-j", default=1, help="Parallel worker processes (-1: all cores).")
+@click.option("--matcher", type=click.Choice(["auto", "float32", "int8"]), default="auto",
+              help="Ratio-test engine, identical output: float32 BLAS, or oneDNN int8 through torch (AMX/VNNI); "
+                   "auto takes int8 for runs long enough to repay loading torch.")
 @click.option("--backend", type=click.Choice(["loky", "dask", "sequential"]), default="loky", help="Where units run.")
 @click.option("--scheduler", help="Dask scheduler address for --backend dask (tcp://host:8786).")
 @click.option("--overwrite", is_flag=True, help="Replace an OUTPUT made with another configuration.")
@@ -109,7 +112,7 @@ S, M, P, R, F = SamplingConfig(), MatchingConfig(), PoseConfig(), RectifyConfig(
 def preprocess(ctx: click.Context, input_path: str, output: str, intrinsics, distortion, every, k, unit_size,
                max_keypoints, contrast_threshold, ratio, gms, gms_threshold, max_error, min_trials, max_trials,
                confidence, ransac_max_points, refine_max_points, seed, size, interpolation, compression, min_matches, min_inliers, min_inlier_ratio, max_ambiguity,
-               rival_cost_ratio, min_parallax, min_crop, max_aspect_distortion, jobs, backend, scheduler, overwrite, quiet) -> None:
+               rival_cost_ratio, min_parallax, min_crop, max_aspect_distortion, jobs, matcher, backend, scheduler, overwrite, quiet) -> None:
     """Turn raw sequences under INPUT into a dataset of weakly rectified pairs in OUTPUT."""
     from . import sources
     from .pipeline import PreprocessConfig, preprocess as run
@@ -133,7 +136,7 @@ def preprocess(ctx: click.Context, input_path: str, output: str, intrinsics, dis
     ctx.meta["interrupt_hint"] = "Finished units are kept; run the same command again to resume."
     bar = _Progress(quiet)
     manifest = run(input_path, output, config, intrinsics=K, distortion=dist, jobs=jobs, backend=backend,
-                   scheduler=scheduler, overwrite=overwrite, progress=bar)
+                   scheduler=scheduler, overwrite=overwrite, progress=bar, matcher=matcher)
     bar.close()
     print_summary(manifest)
 

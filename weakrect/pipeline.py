@@ -40,6 +40,9 @@ RUN_FILE = ".weakrect-run.json"
 WORK_DIR = ".work"
 STAGES = ("decode", "sift", "match", "gms", "pose", "warp", "write")
 FEATURE_CHUNK = 4  # key frames per feature task
+# --matcher auto takes the int8 engine from this many candidate pairs per worker: its torch import
+# costs a worker about 2.7 s, and it saves about 24 ms a pair (make bench, 200 and 2,000 frames)
+INT8_MIN_PAIRS_PER_WORKER = 200
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,7 @@ class UnitTask:
     shard_rel: str
     fingerprint: str
     feature_cache: str | None = None  # folder shared by the units of a sequence (SIFT once per key frame)
+    matcher: str = "float32"  # ratio-test engine (exact either way: not part of the configuration)
 
 
 @dataclass
@@ -264,7 +268,7 @@ def _process_pair(task: UnitTask, i: int, j: int, frames: _Frames, timings) -> t
     cfg = task.config
     f0, f1 = frames.feature(i), frames.feature(j)
     t0 = time.perf_counter()
-    m = matching.ratio_test_matches(f0, f1, cfg.matching.ratio)
+    m = matching.ratio_test_matches(f0, f1, cfg.matching.ratio, task.matcher)
     t1 = time.perf_counter()
     timings["match"] += t1 - t0
     if cfg.matching.gms:
@@ -442,17 +446,21 @@ def preprocess(
     scheduler: str | None = None,
     overwrite: bool = False,
     progress: Callable[..., None] = _noop_progress,
+    matcher: str = "auto",
 ) -> dict[str, Any]:
     """Run the whole pipeline; returns the manifest (also written to OUTPUT/manifest.json).
 
     ``progress(event, **info)`` is called with events ``plan``, ``video``, ``features``, ``unit`` and
     ``done``.
-    Raises InputError/ConfigError for bad input before anything is written.
+    Raises InputError/ConfigError for bad input before anything is written. ``matcher`` picks the
+    ratio test's engine (``float32``, ``int8``, or ``auto``: int8 for runs long enough to repay
+    loading torch); both give identical output.
     """
     config = config or PreprocessConfig()
     config.validate()
     require(jobs >= 1 or jobs == -1, "--jobs must be >= 1 (or -1 for all cores)")
     require(backend in ("loky", "dask", "sequential"), "--backend must be loky, dask or sequential")
+    require(matcher in ("auto",) + matching.ENGINES, "--matcher must be auto, float32 or int8")
     if backend == "dask" and not scheduler:
         raise ConfigError("--backend dask needs --scheduler ADDRESS (e.g. tcp://host:8786)")
     out = Path(output)
@@ -507,7 +515,11 @@ def preprocess(
              pairs=sum(u.num_pairs for _, _, p, _ in work for u in p) + sum(r["candidate_pairs"] for r in reused),
              reused_pairs=sum(r["candidate_pairs"] for r in reused), sequences=len(plans),
              feature_frames=sum(len(n) for *_, n in work))
-    tasks = _task_stream(out, work, config, fp)  # made as the backend asks for them: a long input's plan stays small
+    if matcher == "auto":
+        pending_pairs = sum(u.num_pairs for _, _, p, _ in work for u in p)
+        workers = (os.cpu_count() or 1) if jobs == -1 else (1 if backend == "dask" else jobs)
+        matcher = "int8" if pending_pairs >= INT8_MIN_PAIRS_PER_WORKER * workers else "float32"
+    tasks = _task_stream(out, work, config, fp, matcher)  # made as the backend asks for them: a long input's plan stays small
 
     results = list(reused)
     for result in _run_tasks(tasks, sum(in_flight.values()), jobs, backend, scheduler):
@@ -524,7 +536,7 @@ def preprocess(
                 shutil.rmtree(out / WORK_DIR / kind / _safe_name(result["sequence"]), ignore_errors=True)
 
     manifest = _manifest(out, plans, results, seq_units, config, fp, intrinsics, distortion, jobs, backend,
-                         scheduler, overwrite, input_path)
+                         scheduler, overwrite, input_path, matcher)
     shards.write_manifest(out, manifest)
     shutil.rmtree(out / WORK_DIR, ignore_errors=True)  # caches of a finished run (features, video key frames)
     progress("done", manifest=manifest)
@@ -535,7 +547,7 @@ def _shard_rel(sequence: str, unit: Unit) -> str:
     return f"{shards.SHARD_DIR}/{_safe_name(sequence)}.u{unit.index:05d}.h5"
 
 
-def _task_stream(out: Path, work, config: PreprocessConfig, fp: str):
+def _task_stream(out: Path, work, config: PreprocessConfig, fp: str, matcher: str):
     """Each sequence's feature tasks, then its unit tasks, one at a time."""
     for plan, cache, pending, needed in work:
         name, size = plan.sequence.name, plan.image_size or (0, 0)
@@ -545,7 +557,8 @@ def _task_stream(out: Path, work, config: PreprocessConfig, fp: str):
         for unit in pending:
             rel = _shard_rel(name, unit)
             yield UnitTask(unit, {k: plan.key_names[k] for k in unit.keys}, {k: str(plan.key_paths[k]) for k in unit.keys},
-                           size, plan.sequence.K, plan.sequence.distortion, config, str(out / rel), rel, fp, cache)
+                           size, plan.sequence.K, plan.sequence.distortion, config, str(out / rel), rel, fp, cache,
+                           matcher)
 
 
 def _run_tasks(tasks, count: int, jobs: int, backend: str, scheduler: str | None):
@@ -573,7 +586,7 @@ def _run_tasks(tasks, count: int, jobs: int, backend: str, scheduler: str | None
 
 
 def _manifest(out, plans, results, seq_units, config, fp, intrinsics, distortion, jobs, backend,
-              scheduler, overwrite, input_path) -> dict[str, Any]:
+              scheduler, overwrite, input_path, matcher) -> dict[str, Any]:
     by_shard = {r["shard"]: r for r in results}
     sequences, shard_list = [], []
     totals = Counter()
@@ -616,7 +629,7 @@ def _manifest(out, plans, results, seq_units, config, fp, intrinsics, distortion
         "options": {
             "intrinsics": None if intrinsics is None else np.asarray(intrinsics).tolist(),
             "distortion": None if distortion is None else np.asarray(distortion).tolist(),
-            "jobs": jobs, "backend": backend, "scheduler": scheduler, "overwrite": overwrite,
+            "jobs": jobs, "backend": backend, "scheduler": scheduler, "overwrite": overwrite, "matcher": matcher,
         },
         "shards": shard_list,
         "sequences": sequences,
