@@ -109,7 +109,7 @@ def naive(raw: Path, out: Path, every: int, k: int, threads: int) -> dict:
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def weakrect_run(raw: Path, out: Path, jobs: int, every: int) -> dict:
+def weakrect_run(raw: Path, out: Path, jobs: int, every: int, matcher: str = "auto") -> dict:
     """Run `weakrect preprocess` in a child process (its own peak memory) and read back its timings.
 
     The output is cleared first: a finished dataset of the same configuration would be reused.
@@ -121,7 +121,7 @@ def weakrect_run(raw: Path, out: Path, jobs: int, every: int) -> dict:
         "t = Counter(); n = [0]\n"
         "def prog(e, **i):\n"
         "    if e in ('unit', 'features'): t.update(i['timings'])\n"
-        f"s = time.perf_counter(); m = preprocess({str(raw)!r}, {str(out)!r}, PreprocessConfig.from_dict({{'sampling': {{'every': {every}}}}}), jobs={jobs}, overwrite=True, progress=prog)\n"
+        f"s = time.perf_counter(); m = preprocess({str(raw)!r}, {str(out)!r}, PreprocessConfig.from_dict({{'sampling': {{'every': {every}}}}}), jobs={jobs}, overwrite=True, progress=prog, matcher={matcher!r})\n"
         "w = time.perf_counter() - s\n"
         "from joblib.externals.loky import get_reusable_executor; get_reusable_executor().shutdown(wait=True)  # reap the workers: their peak counts\n"
         "peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024\n"
@@ -179,7 +179,10 @@ def main() -> int:
         keys = render(ROOT / f"keys{args.long}", args.long, every, all_frames=False)
         long = weakrect_run(keys, ROOT / "weakrect_long", args.jobs, 1)
         show(f"weakrect {args.long} frames", long)
-        print(f"peak memory: {ours['peak_rss_mb']:.0f} MB at {args.frames} frames, {long['peak_rss_mb']:.0f} MB at {args.long} frames")
+        # memory against length with the same matcher (the int8 one loads torch: a fixed cost)
+        same = ours if long["matcher"] == ours["matcher"] else weakrect_run(raw, ROOT / "weakrect", args.jobs, 1, long["matcher"])
+        print(f"peak memory, matcher {long['matcher']}: {same['peak_rss_mb']:.0f} MB at {args.frames} frames, "
+              f"{long['peak_rss_mb']:.0f} MB at {args.long} frames")
     return 0
 
 

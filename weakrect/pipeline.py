@@ -115,6 +115,7 @@ class FeatureTask:
     image_size: tuple[int, int]
     config: MatchingConfig
     feature_cache: str
+    matcher: str = "float32"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -127,6 +128,10 @@ def _pair_seed(sequence: str, frame0: str, frame1: str) -> int:
 
 def run_task(task: "UnitTask | FeatureTask") -> dict[str, Any]:
     """Run one task of the stream (what the backends execute)."""
+    if task.matcher == "int8":
+        # Load torch with a worker's first task, whatever it is: loky takes a worker's memory after
+        # its first task as the reference, and restarts a worker that grows 300 MB past it.
+        matching.int8_engine()
     return run_features(task) if isinstance(task, FeatureTask) else run_unit(task)
 
 
@@ -553,7 +558,7 @@ def _task_stream(out: Path, work, config: PreprocessConfig, fp: str, matcher: st
         name, size = plan.sequence.name, plan.image_size or (0, 0)
         for c in range(0, len(needed), FEATURE_CHUNK):
             keys = needed[c:c + FEATURE_CHUNK]
-            yield FeatureTask(name, keys, [str(plan.key_paths[k]) for k in keys], size, config.matching, cache)
+            yield FeatureTask(name, keys, [str(plan.key_paths[k]) for k in keys], size, config.matching, cache, matcher)
         for unit in pending:
             rel = _shard_rel(name, unit)
             yield UnitTask(unit, {k: plan.key_names[k] for k in unit.keys}, {k: str(plan.key_paths[k]) for k in unit.keys},
