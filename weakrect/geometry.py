@@ -69,25 +69,28 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
-def sampson_error_px(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Sampson distance (N,) in pixels of correspondences to the epipolar geometry of (R, t, K)."""
-    Kinv = np.linalg.inv(K)
-    F = Kinv.T @ skew(t) @ R @ Kinv
-    x0 = np.column_stack([points0, np.ones(len(points0))])
-    x1 = np.column_stack([points1, np.ones(len(points1))])
-    Fx0 = x0 @ F.T
-    Ftx1 = x1 @ F
-    num = np.sum(x1 * Fx0, axis=1)
-    den = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
-    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
+def _fundamental(K: np.ndarray, R: np.ndarray, t: np.ndarray, Kinv: np.ndarray | None = None) -> np.ndarray:
+    Kinv = np.linalg.inv(K) if Kinv is None else Kinv
+    return Kinv.T @ skew(t) @ R @ Kinv
+
+
+def _homogeneous(points: np.ndarray) -> np.ndarray:
+    return np.column_stack([np.asarray(points, np.float64), np.ones(len(points))])
 
 
 def _sampson_parts(F: np.ndarray, x0: np.ndarray, x1: np.ndarray):
-    a = x0 @ F.T  # F x0
-    b = x1 @ F  # F^T x1
+    """``F x0``, ``F^T x1``, the epipolar residual ``x1^T F x0`` and the Sampson denominator."""
+    a = x0 @ F.T
+    b = x1 @ F
     e = np.einsum("ij,ij->i", x1, a)
     g = a[:, 0] ** 2 + a[:, 1] ** 2 + b[:, 0] ** 2 + b[:, 1] ** 2
     return a, b, e, g
+
+
+def sampson_error_px(points0: np.ndarray, points1: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Sampson distance (N,) in pixels of correspondences to the epipolar geometry of (R, t, K)."""
+    _, _, e, g = _sampson_parts(_fundamental(K, R, t), _homogeneous(points0), _homogeneous(points1))
+    return np.abs(e) / np.sqrt(np.maximum(g, 1e-300))
 
 
 def refine_pose(
@@ -101,14 +104,12 @@ def refine_pose(
     ``tolerance`` (relative); returns None when it cannot evaluate the error (degenerate input).
     """
     Kinv = np.linalg.inv(K)
-    n = len(points0)
-    x0 = np.column_stack([np.asarray(points0, np.float64), np.ones(n)])
-    x1 = np.column_stack([np.asarray(points1, np.float64), np.ones(n)])
+    x0, x1 = _homogeneous(points0), _homogeneous(points1)
     R = np.array(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64) / np.linalg.norm(t)
 
     def evaluate(R, t):
-        a, b, e, g = _sampson_parts(Kinv.T @ skew(t) @ R @ Kinv, x0, x1)
+        a, b, e, g = _sampson_parts(_fundamental(K, R, t, Kinv), x0, x1)
         if not np.all(g > 0):
             return None
         r = e / np.sqrt(g)

@@ -203,19 +203,17 @@ class _Frames:
             task = self.task
             path = Path(task.key_paths[key])
             features = _load_cached(task.feature_cache, key)
-            if features is not None:
-                if not any(task.image_size):  # no key frame header was readable
-                    task.image_size = features.image_size
-                _check_size(path, features.image_size, task.image_size, task.unit.sequence)
-            else:
+            if features is None:
                 features, image = _extract(task.feature_cache, key, path, task.image_size, task.unit.sequence,
                                            task.config.matching, self.timings)
                 if image is not None:
                     self.images[key] = image
-                    if not any(task.image_size):
-                        task.image_size = features.image_size
             if features is None:
                 self.corrupt.add(task.key_names[key])
+            else:
+                if not any(task.image_size):  # no key frame header was readable
+                    task.image_size = features.image_size
+                _check_size(path, features.image_size, task.image_size, task.unit.sequence)
             self.features[key] = features
         return self.features[key]
 
@@ -516,12 +514,12 @@ def preprocess(
         log.warning(w)
     in_flight = Counter({plan.sequence.name: len(pending) + -(-len(needed) // FEATURE_CHUNK)
                          for plan, _, pending, needed in work})
+    pending_pairs = sum(u.num_pairs for _, _, p, _ in work for u in p)
+    reused_pairs = sum(r["candidate_pairs"] for r in reused)
     progress("plan", units=sum(len(p) for _, _, p, _ in work) + len(reused), reused_units=len(reused),
-             pairs=sum(u.num_pairs for _, _, p, _ in work for u in p) + sum(r["candidate_pairs"] for r in reused),
-             reused_pairs=sum(r["candidate_pairs"] for r in reused), sequences=len(plans),
+             pairs=pending_pairs + reused_pairs, reused_pairs=reused_pairs, sequences=len(plans),
              feature_frames=sum(len(n) for *_, n in work))
     if matcher == "auto":
-        pending_pairs = sum(u.num_pairs for _, _, p, _ in work for u in p)
         workers = (os.cpu_count() or 1) if jobs == -1 else (1 if backend == "dask" else jobs)
         matcher = "int8" if pending_pairs >= INT8_MIN_PAIRS_PER_WORKER * workers else "float32"
     tasks = _task_stream(out, work, config, fp, matcher)  # made as the backend asks for them: a long input's plan stays small
