@@ -17,7 +17,7 @@ from . import __version__
 from .errors import InputError, WeakrectError
 from .filters import REASONS, FilterConfig
 from .geometry import PoseConfig
-from .matching import MatchingConfig
+from .matching import ENGINES, MatchingConfig
 from .rectify import RectifyConfig
 from .shards import COMPRESSION, ShardConfig
 from .sampling import SamplingConfig
@@ -101,7 +101,7 @@ S, M, P, R, F = SamplingConfig(), MatchingConfig(), PoseConfig(), RectifyConfig(
 @click.option("--min-crop", default=F.min_crop_fraction, help="Reject pairs whose overlap crop keeps less of the frame area.")
 @click.option("--max-aspect-distortion", default=F.max_aspect_distortion, help="Reject pairs whose crop must be stretched more than this to fit --size.")
 @click.option("--jobs", "-j", default=1, help="Parallel worker processes (-1: all cores).")
-@click.option("--matcher", type=click.Choice(["auto", "float32", "int8"]), default="auto",
+@click.option("--matcher", type=click.Choice(["auto", *ENGINES]), default="auto",
               help="Ratio-test engine, identical output: float32 BLAS, or oneDNN int8 through torch (AMX/VNNI); "
                    "auto takes int8 for runs long enough to repay loading torch.")
 @click.option("--backend", type=click.Choice(["loky", "dask", "sequential"]), default="loky", help="Where units run.")

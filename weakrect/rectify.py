@@ -94,7 +94,7 @@ def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     which is convex without lens distortion and nearly so with it); columns with gaps are narrowed
     to their longest run first, which keeps the result valid.
     """
-    h, w = mask.shape
+    h = mask.shape[0]
     any_col = mask.any(axis=0)
     lo = np.where(any_col, np.argmax(mask, axis=0), h).astype(np.int32)
     hi = np.where(any_col, h - 1 - np.argmax(mask[::-1], axis=0), -1).astype(np.int32)
@@ -121,16 +121,16 @@ def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     def best_for_widths(widths: np.ndarray):
         """Best (area, x0, width, y0, height) over every left column, for each width (d+1 = widths)."""
         best = (0, 0, 0, 0, 0)
-        for w in widths.tolist():
-            level = w.bit_length() - 1
+        for width in widths.tolist():
+            level = width.bit_length() - 1
             span = 2 ** level
-            top = np.maximum(lo_levels[level][: n - w + 1], lo_levels[level][w - span:])
-            bottom = np.minimum(hi_levels[level][: n - w + 1], hi_levels[level][w - span:])
+            top = np.maximum(lo_levels[level][: n - width + 1], lo_levels[level][width - span:])
+            bottom = np.minimum(hi_levels[level][: n - width + 1], hi_levels[level][width - span:])
             heights = bottom - top + 1
             x0 = int(np.argmax(heights))
-            area = int(heights[x0]) * w
-            if area > best[0] or (area == best[0] and area > 0 and (x0, w) < (best[1], best[2])):
-                best = (area, x0, w, int(top[x0]), int(heights[x0]))
+            area = int(heights[x0]) * width
+            if area > best[0] or (area == best[0] and area > 0 and (x0, width) < (best[1], best[2])):
+                best = (area, x0, width, int(top[x0]), int(heights[x0]))
         return best
 
     # A feasible area from a coarse set of widths bounds the width of the optimum from below
@@ -138,10 +138,10 @@ def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     coarse = best_for_widths(np.unique(np.linspace(1, n, min(n, 24)).astype(int)))
     tallest = int((hi - lo + 1).max())
     min_width = max(1, -(-coarse[0] // tallest))  # ceil
-    area, x0, w, y0, height = best_for_widths(np.arange(min_width, n + 1))
+    area, x0, width, y0, height = best_for_widths(np.arange(min_width, n + 1))
     if area <= 0:
         return None
-    return a + x0, y0, w, height
+    return a + x0, y0, width, height
 
 
 def crop_resize_matrix(rect: tuple[int, int, int, int], out_size: tuple[int, int]) -> np.ndarray:
