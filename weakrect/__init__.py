@@ -1,5 +1,30 @@
-"""weakrect: weak rectification of handheld video for self-supervised depth training."""
+"""weakrect: weak rectification of handheld video for self-supervised depth training.
+
+The Python API (``weakrect.api``), imported on first use so that ``import weakrect`` loads neither
+torch nor h5py:
+
+- ``estimate_relative_pose(points0, points1, K, ...)``: the pipeline's pose stage on your matches.
+- ``open_dataset(path)``: a dataset written by ``weakrect preprocess``, pair by pair (no torch).
+- ``PairDataset(paths, size=None, augment=False)``: its pairs as a torch Dataset, with their K.
+"""
 
 from ._version import __version__
 
-__all__ = ["__version__"]
+# The names weakrect.api provides, imported by __getattr__ on first access.
+_API = ("PairDataset", "RelativePose", "WeakrectDataset", "estimate_relative_pose", "open_dataset")
+
+__all__ = ["__version__", *_API]
+
+
+def __getattr__(name: str):
+    if name in _API:
+        from . import api
+
+        value = getattr(api, name)
+        globals()[name] = value  # later lookups skip __getattr__
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

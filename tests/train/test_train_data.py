@@ -53,7 +53,7 @@ def test_samples_hold_the_pair_and_its_K(dataset):
 
 
 def test_positions_cover_each_epoch_once_and_reshuffle(dataset):
-    ds = PairDataset(list_pairs([dataset["dataset"]]), augmentation=None, seed=3)
+    ds = PairDataset(list_pairs([dataset["dataset"]]), augment=None, seed=3)
     n = len(ds)
     epoch0 = [ds.item_at(p) for p in range(n)]
     epoch1 = [ds.item_at(p) for p in range(n, 2 * n)]
@@ -65,7 +65,7 @@ def test_positions_cover_each_epoch_once_and_reshuffle(dataset):
 def test_two_workers_give_the_samples_of_zero_workers(dataset, method):
     if method not in multiprocessing.get_all_start_methods():
         pytest.skip(f"no {method} here")
-    ds = PairDataset(list_pairs([dataset["dataset"]]), augmentation=Augmentation(), seed=1)
+    ds = PairDataset(list_pairs([dataset["dataset"]]), augment=Augmentation(), seed=1)
     ds[0]  # the parent holds an open handle when the workers start
     serial = _batches(ds, 0)
     # starting part-way (as a resumed run does) continues the same stream
@@ -74,8 +74,8 @@ def test_two_workers_give_the_samples_of_zero_workers(dataset, method):
 
 def test_augmentation_changes_samples_deterministically(dataset):
     refs = list_pairs([dataset["dataset"]])
-    plain = PairDataset(refs, augmentation=None)[5]
-    a = PairDataset(refs, augmentation=Augmentation(), seed=0)
+    plain = PairDataset(refs, augment=None)[5]
+    a = PairDataset(refs, augment=Augmentation(), seed=0)
     s1, s2 = a[5], a[5]
     assert torch.equal(s1["img0"], s2["img0"]) and torch.equal(s1["K"], s2["K"])
     assert s1["index"] == plain["index"]

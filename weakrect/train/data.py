@@ -6,7 +6,10 @@ Sampling is a pure function of a *stream position*: position p is item ``perm_e[
 fork or spawn, and a resumed run all see exactly the same samples.
 
 HDF5 files are opened lazily by the process that reads them and reopened after a fork; a dataset
-pickled for spawn carries no handles. The train/validation split is in ``split``.
+pickled for spawn carries no handles (``weakrect.dataset.api.PairReader`` reads the pairs). The
+train/validation split is in ``weakrect.dataset.split``. :class:`PairDataset` is also the public
+``weakrect.PairDataset``: with a plain DataLoader, positions are ``0 .. len - 1`` of the epoch set
+by :meth:`PairDataset.set_epoch`.
 
 Samples are normalised as SC-Depth's data pipelines do it (``Normalize(mean=0.45, std=0.225)`` after
 ``ArrayToTensor``): every network and every loss sees ``(x - 0.45) / 0.225`` of the [0, 1] image.
@@ -22,14 +25,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import cv2
-import h5py
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from ..dataset import shards
-from ..dataset.reader import PairRef
-from ..errors import DatasetError
+from ..dataset.api import PairReader
+from ..dataset.reader import PairRef, list_pairs
+from ..errors import DatasetError, InputError
 from .geometry import scale_intrinsics
 
 #: SC-Depth's input normalisation (SC-SfMLearner ``train.py``, sc_depth_pl ``SC_Depth*.py``), per channel.
@@ -129,31 +131,73 @@ class Augmentation:
 # --- the dataset ------------------------------------------------------------------------------------
 
 
-class PairDataset(Dataset):
-    """Samples ``{"img0", "img1": (3, H, W) float32, "K": (3, 3) float32, "index": int}``.
+#: What a :class:`PairDataset` reads: a dataset folder, several, the pairs of an open dataset, or
+#: a list of ``PairRef`` (the trainer's train or validation split).
+PairSource = str | os.PathLike | PairReader | Sequence[str | os.PathLike] | Sequence[PairRef]
 
+
+def source_refs(source: PairSource) -> list[PairRef]:
+    """The pairs of ``source`` (see PairSource), in manifest order for dataset folders."""
+    if isinstance(source, PairReader):
+        return list(source.refs)
+    if isinstance(source, (str, os.PathLike)):
+        return list_pairs([source])
+    items = list(source)
+    if all(isinstance(r, PairRef) for r in items):
+        return items
+    if all(isinstance(p, (str, os.PathLike)) for p in items):
+        return list_pairs(items)
+    raise InputError("PairDataset takes dataset folders or PairRefs, not a mix or other objects")
+
+
+def _augmentation(augment: bool | Augmentation | None) -> Augmentation | None:
+    if isinstance(augment, Augmentation):
+        return augment
+    if augment is None or isinstance(augment, bool):
+        return Augmentation() if augment else None
+    raise InputError(f"augment must be a bool or an Augmentation, got {augment!r}")
+
+
+class PairDataset(Dataset):
+    """A torch Dataset of stored pairs with their intrinsics, for any DataLoader (workers included).
+
+    Samples are ``{"img0", "img1": (3, H, W) float32, "K": (3, 3) float32, "index": int}``:
     ``img0`` and ``img1`` are RGB normalised by :func:`normalize` (augmented first, in [0, 1]), so
     their values lie in [-0.45 / 0.225, 0.55 / 0.225] = [-2, 2.44]; ``denormalize`` gives [0, 1] back.
-    Indexed by stream position (module docstring); ``len`` is the number of pairs. ``size`` is the
-    (width, height) the images are resized to (default: the first pair's stored size).
+    ``K`` is the pinhole matrix of the returned images in pixels (OpenCV convention: the centre of
+    the top-left pixel is (0, 0)), resized and augmented with them; ``index`` is the stored pair's
+    position in ``refs`` (``read(index)`` gives the stored pair).
+
+    ``source``: a dataset folder, a list of them, an open dataset (``weakrect.open_dataset``), or a
+    list of ``PairRef``. ``size``: the (width, height) the images are resized to, K scaled to match
+    (default: the first pair's stored size). ``augment``: True for the default
+    :class:`Augmentation` (flip, zoom-and-crop, colour jitter; the same for both images), or an
+    Augmentation. Raises DatasetError when there are no pairs or a shard is unreadable.
+
+    Indexed by stream position (module docstring); ``len`` is the number of pairs, and positions
+    ``0 .. len - 1`` visit every pair once. With ``shuffle`` (the default) position p is pair
+    ``perm[p]`` of a permutation seeded by ``seed``; ``shuffle=False`` makes position i pair i.
+    Augmentation is a pure function of (seed, position), so with a plain DataLoader call
+    :meth:`set_epoch` before each epoch (as with ``DistributedSampler``; not seen by
+    ``persistent_workers``) for new augmentations and a new permutation. HDF5 shards are opened
+    lazily, once per process (reopened after a fork; a pickled dataset carries no handles).
     """
 
     def __init__(
         self,
-        refs: Sequence[PairRef],
+        source: PairSource,
         size: tuple[int, int] | None = None,
-        augmentation: Augmentation | None = None,
+        augment: bool | Augmentation | None = False,
         seed: int = 0,
         shuffle: bool = True,
     ):
-        if not refs:
+        self.pairs = PairReader(source_refs(source))
+        if not self.pairs.refs:
             raise DatasetError("no pairs to train on")
-        self.refs = list(refs)
-        self.augmentation = augmentation
+        self.augmentation = _augmentation(augment)
         self.seed = int(seed)
         self.shuffle = shuffle
-        self._files: dict[str, h5py.File] = {}
-        self._pid = os.getpid()
+        self.epoch = 0
         self._perm: tuple[int, np.ndarray] | None = None
         if size is None:
             h, w = self.read(0)["image0"].shape[:2]
@@ -161,38 +205,30 @@ class PairDataset(Dataset):
             size = (w, h)
         self.size = (int(size[0]), int(size[1]))
 
+    @property
+    def refs(self) -> list[PairRef]:
+        return self.pairs.refs
+
     def __len__(self) -> int:
-        return len(self.refs)
+        return len(self.pairs)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_files"] = {}
         state["_perm"] = None
         return state
 
     def close(self) -> None:
-        for f in self._files.values():
-            f.close()
-        self._files = {}
+        """Close this process's shard handles (a later read opens them again)."""
+        self.pairs.close()
 
-    def _file(self, path: str) -> h5py.File:
-        if os.getpid() != self._pid:  # forked: the parent's handles are not ours to use
-            self._files, self._pid = {}, os.getpid()
-        f = self._files.get(path)
-        if f is None:
-            try:
-                f = self._files[path] = h5py.File(path, "r")
-            except OSError as exc:
-                raise DatasetError(f"shard {path} is unreadable: {exc}") from exc
-        return f
+    def set_epoch(self, epoch: int) -> None:
+        """Offset every position by ``epoch * len(self)``: epoch e's sample i is stream position
+        ``e * len + i`` (its own permutation and augmentation). The trainer's stream stays at 0."""
+        self.epoch = int(epoch)
 
     def read(self, item: int) -> dict[str, Any]:
         """The stored pair ``item`` as ``shards.read_pair`` returns it."""
-        ref = self.refs[item]
-        try:
-            return shards.read_pair(self._file(ref.shard), ref.group)
-        except (OSError, KeyError) as exc:
-            raise DatasetError(f"pair {ref.group} of {ref.shard} is unreadable: {exc}") from exc
+        return self.pairs.read(item)
 
     def item_at(self, position: int) -> int:
         epoch, i = divmod(int(position), len(self.refs))
@@ -203,12 +239,13 @@ class PairDataset(Dataset):
         return int(self._perm[1][i])
 
     def __getitem__(self, position: int) -> dict[str, Any]:
+        position = int(position) + self.epoch * len(self.refs)
         item = self.item_at(position)
         pair = self.read(item)
         images = [np.asarray(pair[k], dtype=np.float32) / 255.0 for k in ("image0", "image1")]
         images, K = resize(images, pair["K"], *self.size)
         if self.augmentation is not None:
-            rng = np.random.default_rng([self.seed, 1, int(position)])
+            rng = np.random.default_rng([self.seed, 1, position])
             images, K = self.augmentation.apply(images, K, rng)
         sample = {
             f"img{i}": normalize(torch.from_numpy(np.ascontiguousarray(im.transpose(2, 0, 1))))
