@@ -11,6 +11,7 @@ import click
 
 from .._version import __version__
 from ..errors import WeakrectError
+from .ui import StderrHandler
 
 
 class WeakrectGroup(click.Group):
@@ -45,6 +46,8 @@ def main(verbose: bool) -> None:
     synth       render a synthetic sequence with exact poses and depth
     """
     logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s: %(message)s", stream=sys.stderr
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(levelname)s: %(message)s",
+        handlers=[StderrHandler()],  # sys.stderr as it is at each message: above a live progress bar
     )
     logging.getLogger("distributed").setLevel(logging.WARNING)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import click
@@ -13,6 +14,7 @@ from ..dataset.manifest import MANIFEST, load_manifest
 from ..dataset.verify import contact_sheet, verify
 from ..errors import DatasetError, InputError
 from ..io import atomic
+from . import ui
 from .app import main
 from .preprocess import print_summary
 
@@ -25,16 +27,21 @@ _DIR = click.Path(exists=True, file_okay=False, dir_okay=True)
 @click.option("--pairs", "num_pairs", default=8, show_default=True, help="Pairs on the contact sheet.")
 def inspect_command(dataset: str, sheet: str | None, num_pairs: int) -> None:
     """Print DATASET's summary and verify it: every shard opens, every pair is complete, counts match."""
-    report = verify(dataset)
+    with ui.status(f"verifying {dataset}: reading every pair"):
+        report = verify(dataset)
     print_summary(report["manifest"])
     if report["problems"]:
         for problem in report["problems"]:
-            click.echo(f"problem: {problem}", err=True)
+            ui.echo(f"problem: {problem}", err=True, style="red")
         raise DatasetError(f"{dataset}: {len(report['problems'])} problem(s) found; {report['pairs']} readable pairs")
-    click.echo(f"verified: {report['pairs']} pairs in {len(report['manifest']['shards'])} shard(s), all complete")
+    ui.echo(
+        f"verified: {report['pairs']} pairs in {len(report['manifest']['shards'])} shard(s), all complete",
+        style="bold green",
+    )
     if sheet:
-        n = contact_sheet(dataset, sheet, num_pairs)
-        click.echo(f"contact sheet of {n} pairs: {sheet}")
+        with ui.status(f"drawing a contact sheet of {num_pairs} pairs"):
+            n = contact_sheet(dataset, sheet, num_pairs)
+        ui.echo(f"contact sheet of {n} pairs: {sheet}")
 
 
 @main.command("export")
@@ -53,13 +60,22 @@ def inspect_command(dataset: str, sheet: str | None, num_pairs: int) -> None:
 @click.option("--jpeg-quality", type=click.IntRange(0, 100), default=95, show_default=True)
 def export_command(dataset: str, directory: str, format_: str, val_fraction: float, jpeg_quality: int) -> None:
     """Write DATASET to DIRECTORY in another trainer's layout (sc-depth: SC-SfMLearner's pair folders)."""
-    summary = export(dataset, directory, format_, val_fraction=val_fraction, jpeg_quality=jpeg_quality)
+    t0 = time.monotonic()
+    with ui.status(f"exporting {dataset} to {directory} ({format_})"):
+        summary = export(dataset, directory, format_, val_fraction=val_fraction, jpeg_quality=jpeg_quality)
+    elapsed = time.monotonic() - t0
+    t = ui.table(["sequence", "folder", "pairs", "split"])
+    t.columns[1].justify = t.columns[3].justify = "left"
     split = {"train": 0, "val": 0}
     for s in summary["sequences"]:
         split[s["split"]] += 1
-    click.echo(
+        ui.add_row(t, [s["sequence"], s["folder"], s["num_pairs"], s["split"]])
+    ui.print_table(t)
+    rate = summary["num_pairs"] / elapsed if elapsed > 0 else 0.0
+    ui.echo(
         f"exported {summary['num_pairs']} pairs of {len(summary['sequences'])} sequences to {directory} "
-        f"({split['train']} train, {split['val']} val)"
+        f"({split['train']} train, {split['val']} val) in {elapsed:.1f} s, {rate:.1f} pairs/s",
+        style="bold green",
     )
 
 

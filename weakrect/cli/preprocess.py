@@ -1,10 +1,11 @@
-"""`weakrect preprocess`: its options (derived from PreprocessConfig), progress line and summary."""
+"""`weakrect preprocess`: its options (derived from PreprocessConfig), progress bars and summary."""
 
 from __future__ import annotations
 
 import logging
-import sys
+import os
 import time
+from collections.abc import Callable
 from typing import Any
 
 import click
@@ -13,19 +14,20 @@ from ..config import to_dict, to_toml
 from ..errors import InputError
 from ..io.intrinsics import parse_distortion_option, parse_intrinsics_option
 from ..preprocess import PreprocessConfig, preprocess, resolve_config
-from ..preprocess.config import DEFAULT_PRESET, presets
+from ..preprocess.config import DEFAULT_PRESET, ExecutionConfig, presets
 from ..preprocess.filters import REASONS
+from . import ui
 from .app import main
 from .options import GroupedCommand, config_options, pop_config_layers
 
 log = logging.getLogger("weakrect")
 
 TITLES = {
-    "sampling": "Input and candidate pairs",
+    "sampling": "Input",
     "matching": "Matching",
     "pose": "Pose",
     "rectify": "Rectification",
-    "filter": "Validity filter",
+    "filter": "Filter",
     "shards": "Output",
     "execution": "Execution",
 }
@@ -47,6 +49,7 @@ def _size(value: str) -> dict[str, int]:
         "intrinsics": TITLES["sampling"],
         "distortion": TITLES["sampling"],
         "overwrite": TITLES["shards"],
+        "quiet": TITLES["execution"],
         "print_config": "Configuration",
     },
 )
@@ -61,7 +64,7 @@ def _size(value: str) -> dict[str, int]:
 @click.option("--distortion", help="k1,k2,p1,p2[,k3] (OpenCV's model), removed inside the rectification warp.")
 @click.option("--overwrite", is_flag=True, help="Replace an OUTPUT made with another configuration.")
 @click.option("--print-config", is_flag=True, help="Print the resolved settings as TOML and exit.")
-@click.option("--quiet", "-q", is_flag=True, help="No progress line.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bars (the summary is still printed).")
 @click.pass_context
 def preprocess_command(
     ctx: click.Context,
@@ -86,128 +89,187 @@ def preprocess_command(
     K = parse_intrinsics_option(intrinsics) if intrinsics else None
     dist = parse_distortion_option(distortion) if distortion else None
     ctx.meta["interrupt_hint"] = "Finished units are kept; run the same command again to resume."
-    bar = Progress(quiet)
-    manifest = preprocess(
-        input_path, output, config, intrinsics=K, distortion=dist, overwrite=overwrite, progress=bar, preset=preset
+    t0 = time.monotonic()
+    with ui.ProgressDisplay(enabled=not quiet) as display:
+        bar = PreprocessProgress(display)
+        manifest = preprocess(
+            input_path, output, config, intrinsics=K, distortion=dist, overwrite=overwrite, progress=bar, preset=preset
+        )
+    print_summary(
+        manifest,
+        elapsed=time.monotonic() - t0,
+        processed=bar.processed,
+        reused=bar.reused_pairs,
+        workers=workers_text(config.execution),
     )
-    bar.close()
-    print_summary(manifest, elapsed=time.monotonic() - bar.start, processed=bar.done - bar.base)
 
 
-class Progress:
-    """One self-updating progress line on stderr (a line every 5 s when stderr is not a terminal)."""
+def workers_text(execution: ExecutionConfig) -> str:
+    """Where the units ran, for the summary: ``2 workers (all cores)``, ``in this process``, ..."""
+    if execution.backend == "dask":
+        return f"on the Dask cluster {execution.scheduler}"
+    jobs = (os.cpu_count() or 1) if execution.jobs == -1 else execution.jobs
+    if execution.backend == "sequential" or jobs == 1:
+        return "in this process"
+    return f"{jobs} workers" + (" (all cores)" if execution.jobs == -1 else "")
 
-    def __init__(self, quiet: bool) -> None:
-        self.quiet = quiet
-        self.start = time.monotonic()
-        self.total = self.done = self.kept = self.units = self.units_done = self.base = 0
-        self.frames = self.frames_done = 0
-        self.tty = sys.stderr.isatty()
-        self.last = 0.0
+
+class PreprocessProgress:
+    """The ``progress(event, **info)`` callback of :func:`weakrect.preprocess.preprocess`, drawn on a
+    :class:`ui.ProgressDisplay`: key frames decoded from videos, SIFT on key frames, pairs done with
+    their rate and ETA. It also counts what the summary needs (pairs processed by this run and
+    reused from an earlier one). Events it does not know are ignored, and so are missing fields."""
+
+    def __init__(self, display: ui.ProgressDisplay) -> None:
+        self.display = display
+        self.processed = self.kept = self.reused_pairs = 0
+        self.units = self.units_done = 0
+        self._video: int | None = None
+        self._features: int | None = None
+        self._pairs: int | None = None
+        self._handlers: dict[str, Callable[[dict[str, Any]], None]] = {
+            "video": self._on_video,
+            "plan": self._on_plan,
+            "features": self._on_features,
+            "unit": self._on_unit,
+            "done": self._on_done,
+        }
 
     def __call__(self, event: str, **info: Any) -> None:
-        if event == "plan":
-            self.total, self.done, self.units = info["pairs"], info["reused_pairs"], info["units"]
-            self.units_done = info["reused_units"]
-            self.frames = info.get("feature_frames", 0)
-            if info["reused_units"]:
-                log.info("resuming: %d of %d units already done", info["reused_units"], info["units"])
-            self.start = time.monotonic()
-            self.base = self.done
-        elif event == "video":
-            self._line(f"decoding video {info['sequence']}: {info['frames']} frames", force=False)
-        elif event == "features":
-            self.frames_done += info["frames"]
-            self._line(
-                f"SIFT on key frames {self.frames_done}/{self.frames}  (pairs {self.done}/{self.total})", force=False
+        handler = self._handlers.get(event)
+        if handler is not None:
+            handler(info)
+
+    def _on_video(self, info: dict[str, Any]) -> None:
+        text = f"decoding {info.get('sequence', 'video')}"
+        frames = int(info.get("frames", 0) or 0)
+        if self._video is None:
+            self._video = self.display.add_task(text, total=None, completed=frames)
+        else:
+            self.display.update(self._video, completed=frames, description=text)
+
+    def _on_plan(self, info: dict[str, Any]) -> None:
+        if self._video is not None:
+            self.display.remove(self._video)
+            self._video = None
+        pairs, self.reused_pairs = int(info.get("pairs", 0)), int(info.get("reused_pairs", 0))
+        self.units, self.units_done = int(info.get("units", 0)), int(info.get("reused_units", 0))
+        if self.units_done:
+            log.info("resuming: %d of %d units already done", self.units_done, self.units)
+        if not self.display.is_live:
+            self.display.message(
+                f"{info.get('sequences', '?')} sequence(s): {pairs} candidate pairs in {self.units} units"
+                + (f", {self.reused_pairs} pairs done before" if self.reused_pairs else "")
             )
-        elif event == "unit":
-            self.done += info["candidate_pairs"]
-            self.kept += info["kept_pairs"]
-            self.units_done += 1
-            rate = (self.done - self.base) / max(time.monotonic() - self.start, 1e-9)
-            eta = (self.total - self.done) / rate if rate > 0 else 0
-            pct = 100.0 * self.done / max(self.total, 1)
-            self._line(
-                f"pairs {self.done}/{self.total} ({pct:.0f}%)  units {self.units_done}/{self.units}  "
-                f"kept {self.kept}  {rate:.1f} pairs/s  eta {eta:.0f}s",
-                force=self.units_done == self.units,
-            )
+        frames = int(info.get("feature_frames", 0) or 0)
+        if frames:
+            self._features = self.display.add_task("SIFT key frames", total=frames)
+        self._pairs = self.display.add_task("pairs", total=pairs, completed=self.reused_pairs, info=self._info())
 
-    def _line(self, text: str, force: bool) -> None:
-        if self.quiet:
-            return
-        now = time.monotonic()
-        if self.tty:
-            click.echo("\r" + text.ljust(100), nl=False, err=True)
-        elif force or now - self.last > 5:
-            click.echo(text, err=True)
-            self.last = now
+    def _on_features(self, info: dict[str, Any]) -> None:
+        if self._features is not None:
+            self.display.update(self._features, advance=int(info.get("frames", 0) or 0))
 
-    def close(self) -> None:
-        if self.tty and not self.quiet:
-            click.echo("", err=True)
+    def _on_unit(self, info: dict[str, Any]) -> None:
+        self.processed += int(info.get("candidate_pairs", 0) or 0)
+        self.kept += int(info.get("kept_pairs", 0) or 0)
+        self.units_done += 1
+        if self._pairs is not None:
+            self.display.update(self._pairs, advance=int(info.get("candidate_pairs", 0) or 0), info=self._info())
+
+    def _on_done(self, info: dict[str, Any]) -> None:
+        self.display.stop()
+
+    def _info(self) -> str:
+        return f"kept {self.kept}, units {self.units_done}/{self.units}"
 
 
-SHORT = {
-    "corrupt_frame": "corrupt",
-    "too_few_matches": "matches",
-    "estimation_failed": "failed",
-    "too_few_inliers": "inliers",
-    "low_inlier_ratio": "inl.ratio",
-    "degenerate": "planar",
-    "low_parallax": "parallax",
-    "crop_too_small": "crop",
-    "aspect_distorted": "aspect",
+# reason: (column, what it means)
+REASON_TEXT = {
+    "corrupt_frame": ("corrupt", "a frame is corrupt or unreadable"),
+    "too_few_matches": ("matches", "too few GMS matches"),
+    "estimation_failed": ("failed", "estimation failed"),
+    "too_few_inliers": ("inliers", "too few inliers"),
+    "low_inlier_ratio": ("inl.ratio", "low inlier ratio"),
+    "degenerate": ("planar", "planar scene makes the rotation ambiguous"),
+    "graph_inconsistent": ("graph", "the pair's matches contradict the rotation the sequence graph gives it"),
+    "low_parallax": ("parallax", "too little translation (near-pure rotation or static)"),
+    "crop_too_small": ("crop", "overlap crop too small"),
+    "aspect_distorted": ("aspect", "crop too stretched"),
 }
+SHORT = {reason: column for reason, (column, _) in REASON_TEXT.items()}
 
 
-def print_summary(manifest: dict[str, Any], elapsed: float | None = None, processed: int = 0) -> None:
-    """The end-of-run table: per sequence, what was kept, what was dropped and why; then any hint."""
-    cols = ["sequence", "frames", "keys", "pairs", "kept"] + [SHORT[r] for r in REASONS]
-    rows = []
-    for s in manifest["sequences"]:
-        rows.append(
-            [s["name"], s["frames"], s["key_frames"], s["candidate_pairs"], s["kept_pairs"]]
-            + [s["rejected"][r] for r in REASONS]
-        )
+def _shown_reasons(totals: dict[str, Any]) -> list[str]:
+    """The reasons that dropped any pair: the known ones in the pipeline's order, then any other."""
+    rejected = totals.get("rejected", {})
+    ordered = list(REASONS) + [r for r in rejected if r not in REASONS]
+    return [r for r in ordered if rejected.get(r, 0)]
+
+
+def print_summary(
+    manifest: dict[str, Any],
+    elapsed: float | None = None,
+    processed: int = 0,
+    reused: int = 0,
+    workers: str | None = None,
+) -> None:
+    """The end-of-run table: per sequence, what was kept, what was dropped and why (a column for each
+    reason that dropped any pair); then the time and rate of the run, skipped sequences, corrupt
+    frames and hints."""
     t = manifest["totals"]
-    rows.append(
-        ["total", t["frames"], t["key_frames"], t["candidate_pairs"], t["kept_pairs"]]
-        + [t["rejected"][r] for r in REASONS]
+    reasons = _shown_reasons(t)
+    table = ui.table(
+        ["sequence", "frames", "keys", "pairs", "kept", "dropped"] + [REASON_TEXT.get(r, (r, r))[0] for r in reasons]
     )
-    widths = [max(len(str(c)), *(len(str(r[i])) for r in rows)) for i, c in enumerate(cols)]
 
-    def fmt(r: list) -> str:
-        return "  ".join(str(v).ljust(w) if i == 0 else str(v).rjust(w) for i, (v, w) in enumerate(zip(r, widths)))
+    def row(name: str, s: dict[str, Any]) -> list[Any]:
+        rejected = s.get("rejected", {})
+        return [
+            name,
+            s["frames"],
+            s["key_frames"],
+            s["candidate_pairs"],
+            s["kept_pairs"],
+            s["candidate_pairs"] - s["kept_pairs"],
+        ] + [rejected.get(r, 0) for r in reasons]
 
-    click.echo(fmt(cols))
-    for r in rows[:-1]:
-        click.echo(fmt(r))
-    click.echo("-" * len(fmt(cols)))
-    click.echo(fmt(rows[-1]))
-    kept = t["kept_pairs"]
-    line = (
-        f"kept {kept} of {t['candidate_pairs']} candidate pairs "
-        f"({100.0 * kept / max(t['candidate_pairs'], 1):.0f}%) in {len(manifest['shards'])} shard(s)"
+    sequences = manifest["sequences"]
+    for i, s in enumerate(sequences):
+        ui.add_row(table, row(s["name"], s), end_section=i == len(sequences) - 1)
+    ui.add_row(table, row("total", t), style="bold")
+    ui.print_table(table)
+
+    kept, candidates = t["kept_pairs"], t["candidate_pairs"]
+    ui.echo(
+        f"kept {kept} of {candidates} candidate pairs ({100.0 * kept / max(candidates, 1):.0f}%) "
+        f"in {len(manifest['shards'])} shard(s)",
+        style="bold green" if kept else "bold red",
     )
     if elapsed is not None:
-        line += f"; {elapsed:.1f} s" + (f", {processed / elapsed:.1f} pairs/s" if processed and elapsed > 0 else "")
-    click.echo(line)
-    for s in manifest["sequences"]:
+        rate = processed / elapsed if elapsed > 0 else 0.0
+        took = f"{elapsed:.1f} s" + (f" ({ui.hms(elapsed)})" if elapsed >= 60 else "")
+        line = f"elapsed {took}: {processed} pairs processed, {rate:.1f} pairs/s"
+        if reused:
+            line += f"; {reused} reused from an earlier run"
+        if workers:
+            line += f"; {workers}"
+        ui.echo(line)
+    for s in sequences:
         if s["skipped"]:
-            click.echo(f"skipped {s['name']}: {s['skipped']}")
+            ui.echo(f"skipped {s['name']}: {s['skipped']}", style="yellow")
         if s["corrupt_frames"]:
             more = " ..." if len(s["corrupt_frames"]) > 5 else ""
-            click.echo(
+            ui.echo(
                 f"{s['name']}: {len(s['corrupt_frames'])} corrupt frame(s) skipped: "
-                f"{', '.join(s['corrupt_frames'][:5])}{more}"
+                f"{', '.join(s['corrupt_frames'][:5])}{more}",
+                style="yellow",
             )
-    click.echo(
-        "rejection reasons: matches = too few GMS matches, failed = estimation failed, inliers = too few "
-        "inliers, inl.ratio = low inlier ratio, planar = planar scene makes the rotation ambiguous, parallax = "
-        "too little translation (near-pure rotation or static), crop = overlap crop too small, aspect = crop "
-        "too stretched"
-    )
+    if reasons:
+        ui.echo(
+            "dropped because: "
+            + ", ".join(f"{REASON_TEXT.get(r, (r, r))[0]} = {REASON_TEXT.get(r, (r, r))[1]}" for r in reasons),
+            style="dim",
+        )
     for hint in manifest.get("hints", []):
-        click.echo(f"hint: {hint}")
+        ui.echo(f"hint: {hint}", style="yellow")

@@ -6,6 +6,7 @@ import time
 
 import click
 
+from . import ui
 from .app import main
 
 
@@ -26,13 +27,15 @@ def synth_command(
     in mm, camera-to-world poses, camera-intrinsics.txt)."""
     from .. import synthetic
 
-    t0 = time.time()
+    t0 = time.monotonic()
+    with ui.ProgressDisplay() as display:
+        task = display.add_task("rendering", total=frames)
 
-    def progress(i: int, n: int) -> None:
-        if (i + 1) % 10 == 0 or i + 1 == n:
-            click.echo(f"\r{i + 1}/{n} frames", nl=False, err=True)
+        def progress(i: int, n: int) -> None:
+            display.update(task, completed=i + 1, total=n)
 
-    synthetic.render_sequence(
-        out_dir, frames, width, height, seed, grayscale=grayscale, supersample=supersample, progress=progress
-    )
-    click.echo(f"\nwrote {frames} frames to {out_dir} in {time.time() - t0:.1f} s", err=True)
+        synthetic.render_sequence(
+            out_dir, frames, width, height, seed, grayscale=grayscale, supersample=supersample, progress=progress
+        )
+    elapsed = time.monotonic() - t0
+    ui.echo(f"wrote {frames} frames to {out_dir} in {elapsed:.1f} s ({frames / max(elapsed, 1e-9):.1f} frames/s)")

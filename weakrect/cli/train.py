@@ -3,15 +3,19 @@ results; torch is imported only when one of them runs."""
 
 from __future__ import annotations
 
-import sys
+import math
 import time
+from pathlib import Path
 from typing import Any
 
 import click
 
 from ..config import to_toml
+from ..dataset.manifest import MANIFEST
+from ..errors import InputError
 from ..train.config import PRECISIONS, TrainConfig, recipe_for, recipes, resolve_train_config
 from ..train.protocols import PROTOCOLS
+from . import ui
 from .app import main
 from .options import GroupedCommand, config_options, pop_config_layers
 
@@ -20,52 +24,42 @@ TITLES = {"data": "Data", "model": "Model", "loss": "Loss", "optim": "Optimisati
 
 
 class TrainProgress:
-    """A one-line progress bar on stderr: step, loss, speed, time left. Redraws in place on a terminal
-    (at most every ``min_interval`` s); elsewhere it writes a line for each logged step only."""
+    """The ``progress(event, **info)`` callback of :func:`weakrect.train.trainer.train`: a bar with
+    the step, loss, speed and time left on a terminal (from ``start`` to ``end``); elsewhere a plain
+    line for each logged step only. Events it does not know are ignored."""
 
-    def __init__(self, enabled: bool = True, stream: Any = None, min_interval: float = 0.2) -> None:
-        self.stream = stream if stream is not None else sys.stderr
+    def __init__(self, enabled: bool = True, label: str = "train") -> None:
         self.enabled = enabled
-        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
-        self.min_interval = min_interval
-        self.total = self.start = 0
+        self.label = label
+        self.display: ui.ProgressDisplay | None = None
+        self.task = 0
+        self.start = self.total = 0
         self.t0 = time.perf_counter()
-        self._last = 0.0
 
     def __call__(self, event: str, **info: Any) -> None:
         if not self.enabled:
             return
         if event == "start":
-            self.start, self.total = info["step"], info["total"]
+            self.close()
+            self.start, self.total = int(info.get("step", 0)), int(info.get("total", 0))
             self.t0 = time.perf_counter()
-            self.enabled = self.start < self.total
-        elif event == "step":
-            self._draw(info["step"], info["loss"], info["logged"])
-        elif event == "end" and self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
+            if self.start < self.total:
+                self.display = ui.ProgressDisplay(interval=math.inf).start()  # plain: logged steps only
+                self.task = self.display.add_task(self.label, total=self.total, completed=self.start)
+        elif event == "step" and self.display is not None:
+            step = int(info.get("step", self.start))
+            elapsed = time.perf_counter() - self.t0
+            rate = (step - self.start) / elapsed if elapsed > 0 else 0.0
+            loss = info.get("loss")
+            text = (f"loss {loss:.4f}, " if isinstance(loss, (int, float)) else "") + f"{rate:.2f} step/s"
+            self.display.update(self.task, completed=step, info=text, force=bool(info.get("logged")))
+        elif event == "end":
+            self.close()
 
-    def _draw(self, step: int, loss: float, force: bool) -> None:
-        now = time.perf_counter()
-        if not force and (not self.tty or (now - self._last < self.min_interval and step < self.total)):
-            return
-        self._last = now
-        elapsed = now - self.t0
-        rate = (step - self.start) / elapsed if elapsed > 0 else 0.0
-        left = (self.total - step) / rate if rate > 0 else float("nan")
-        width = 24
-        filled = int(width * step / max(self.total, 1))
-        bar = "#" * filled + "-" * (width - filled)
-        text = f"[{bar}] step {step}/{self.total}  loss {loss:.4f}  {rate:.2f} step/s  left {_hms(left)}"
-        self.stream.write(("\r" + text + "\x1b[K") if self.tty else text + "\n")
-        self.stream.flush()
-
-
-def _hms(seconds: float) -> str:
-    if seconds != seconds or seconds == float("inf"):
-        return "?"
-    s = int(round(seconds))
-    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
+    def close(self) -> None:
+        if self.display is not None:
+            self.display.stop()
+            self.display = None
 
 
 @main.command("train", cls=GroupedCommand, groups={"out": "Run", "resume": "Run", "print_config": "Configuration"})
@@ -100,16 +94,46 @@ def train_command(
     if print_config:
         click.echo(to_toml(cfg.sections(), f"weakrect train settings (recipe {recipe})"), nl=False)
         return
+    _check_datasets(datasets)
     from ..train.trainer import train
 
     ctx.meta["interrupt_hint"] = f"The checkpoint is in {out}/checkpoints/last.pt; --resume continues the run."
-    result = train(cfg, progress=TrainProgress(cfg.runtime.progress))
+    bar = TrainProgress(cfg.runtime.progress)
+    try:
+        result = train(cfg, progress=bar)
+    finally:
+        bar.close()
+    print_train_summary(result)
+
+
+def _check_datasets(datasets: tuple[str, ...]) -> None:
+    """A folder without a manifest is not a dataset at all: bad input (exit 2), said before torch loads.
+    A dataset whose manifest is damaged is the library's DatasetError (exit 1)."""
+    for dataset in datasets:
+        if not (Path(dataset) / MANIFEST).is_file():
+            raise InputError(
+                f"{dataset} is not a weakrect dataset (no {MANIFEST}); "
+                f"make one with `weakrect preprocess INPUT {dataset}`"
+            )
+
+
+def print_train_summary(result: Any) -> None:
+    """The headline of a run (steps, time, speed, loss), then what it trained on and wrote."""
     first = "n/a" if result.first_loss is None else f"{result.first_loss:.4f}"
     last = "n/a" if result.last_loss is None else f"{result.last_loss:.4f}"
-    click.echo(
-        f"steps {result.start_step} -> {result.step} in {result.seconds:.1f} s "
-        f"({result.steps_per_s:.2f} steps/s, batch {result.batch_size}, {result.size[0]}x{result.size[1]}, "
-        f"{result.num_pairs} training pairs); loss {first} -> {last}; checkpoint {result.checkpoint}"
+    ui.echo(
+        f"steps {result.start_step} -> {result.step} in {result.seconds:.1f} s ({result.steps_per_s:.2f} steps/s); "
+        f"loss {first} -> {last}",
+        style="bold green",
+    )
+    ui.print_fields(
+        [
+            ("batch", result.batch_size),
+            ("image size", f"{result.size[0]}x{result.size[1]}"),
+            ("training pairs", result.num_pairs),
+            ("checkpoint", result.checkpoint),
+            ("run", result.run),
+        ]
     )
 
 
@@ -169,15 +193,16 @@ def eval_command(run_or_checkpoint: str, frames: str, out: str | None, **options
 
     result = evaluate(run_or_checkpoint, frames, out, **options)
     base = result["constant_depth"]
-    click.echo(
+    ui.echo(
         f"{result['num_images']} images, checkpoint {result['checkpoint']} (step {result['step']}), "
         f"protocol {result['protocol']}, {result['precision']}"
     )
-    click.echo("          " + " ".join(f"{k:>8}" for k in METRICS))
-    click.echo("model     " + " ".join(f"{result[k]:8.4f}" for k in METRICS))
-    click.echo("constant  " + " ".join(f"{base[k]:8.4f}" for k in METRICS))
+    t = ui.table(["", *METRICS])
+    ui.add_row(t, ["model", *(f"{result[k]:.4f}" for k in METRICS)], style="bold")
+    ui.add_row(t, ["constant", *(f"{base[k]:.4f}" for k in METRICS)])
+    ui.print_table(t)
     if out is not None:
-        click.echo(f"written to {out}")
+        ui.echo(f"written to {out}")
 
 
 def _ints(value: str) -> tuple[int, ...]:
@@ -187,7 +212,16 @@ def _ints(value: str) -> tuple[int, ...]:
         raise click.BadParameter(f"{value!r}: expected comma-separated integers, e.g. 0,1") from exc
 
 
-@main.command("experiment")
+@main.command(
+    "experiment",
+    cls=GroupedCommand,
+    groups={
+        **dict.fromkeys(("arms", "seeds"), "Arms"),
+        **dict.fromkeys(("frames_root", "eval_frames"), "Data"),
+        **dict.fromkeys(("steps", "batch_size", "width", "height", "eval_every", "pretrained"), "Training"),
+        **dict.fromkeys(("threads", "num_workers", "precision"), "Runtime"),
+    },
+)
 @click.argument("out", type=click.Path(file_okay=False))
 @click.option(
     "--arms",
@@ -252,17 +286,22 @@ def experiment_command(
 
     def on_run(i: int, n: int, arm: str, seed: int) -> None:
         elapsed = time.monotonic() - t0
-        eta = f", about {_hms(elapsed / i * (n - i))} left" if i else ""
-        click.echo(f"run {i + 1}/{n}: {arm}, seed {seed}{eta}", err=True)
+        eta = f", about {ui.hms(elapsed / i * (n - i))} left" if i else ""
+        ui.echo(f"run {i + 1}/{n}: {arm}, seed {seed}{eta}", err=True, style="bold")
 
-    results = run_comparison(out, settings, frames_root, eval_frames, progress=TrainProgress(), on_run=on_run)
+    bar = TrainProgress()
+    try:
+        results = run_comparison(out, settings, frames_root, eval_frames, progress=bar, on_run=on_run)
+    finally:
+        bar.close()
     summary = results["summary"]
-    click.echo(f"{'arm':<10} {'abs_rel':>8} {'range':>15} {'a1':>6} {'steps/s':>8}")
+    t = ui.table(["arm", "abs_rel", "range", "a1", "steps/s"])
     for arm, a in summary["arms"].items():
         rng = f"{a['abs_rel']['min']:.4f}-{a['abs_rel']['max']:.4f}"
-        click.echo(f"{arm:<10} {a['abs_rel']['mean']:8.4f} {rng:>15} {a['a1']['mean']:6.3f} {a['steps_per_s']:8.2f}")
+        ui.add_row(t, [arm, f"{a['abs_rel']['mean']:.4f}", rng, f"{a['a1']['mean']:.3f}", f"{a['steps_per_s']:.2f}"])
     const = summary["constant_depth"]
-    click.echo(f"{'constant':<10} {const['abs_rel']:8.4f} {'':>15} {const['a1']:6.3f}")
+    ui.add_row(t, ["constant", f"{const['abs_rel']:.4f}", "", f"{const['a1']:.3f}", ""], style="dim")
+    ui.print_table(t)
     for key, value in summary["verdict"].items():
-        click.echo(f"{key}: {value}")
-    click.echo(f"wrote {out}/results.json and {out}/results.png")
+        ui.echo(f"{key}: {value}")
+    ui.echo(f"wrote {out}/results.json and {out}/results.png")

@@ -28,7 +28,7 @@ class ExecutionConfig:
 
     SECTION: ClassVar[str] = "execution"
 
-    jobs: int = setting(1, "Parallel worker processes (-1: all cores).")
+    jobs: int = setting(-1, "Parallel worker processes: -1 for one per core, 1 to run in this process.")
     backend: str = setting("loky", "Where units run.", choices=BACKENDS)
     scheduler: str | None = setting(None, "Dask scheduler address for --backend dask (tcp://host:8786).")
     matcher: str = setting(
@@ -39,7 +39,7 @@ class ExecutionConfig:
     )
 
     def validate(self) -> None:
-        check(self, "jobs", self.jobs >= 1 or self.jobs == -1, "must be >= 1 (or -1 for all cores)")
+        check(self, "jobs", self.jobs >= 1 or self.jobs == -1, "must be >= 1, or -1 for one per core")
         check(
             self,
             "scheduler",
