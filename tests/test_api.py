@@ -11,6 +11,7 @@ import subprocess
 import sys
 
 import cv2
+import h5py
 import numpy as np
 import pytest
 from conftest import gt_relative
@@ -18,7 +19,7 @@ from conftest import gt_relative
 import weakrect
 from weakrect.dataset import shards
 from weakrect.dataset.manifest import load_manifest
-from weakrect.dataset.reader import list_pairs, walk_pairs
+from weakrect.dataset.reader import iter_pair_refs, list_pairs, walk_pairs
 from weakrect.errors import ConfigError, DatasetError, InputError
 from weakrect.geometry import rotation_angle_deg, so3_exp
 from weakrect.io.frames import read_frame_strict
@@ -351,3 +352,52 @@ def test_pair_dataset_sources_and_augmentation(dataset):
     with pytest.raises(DatasetError):
         weakrect.PairDataset([])
     opened.close()
+
+
+# --- rectify_pair ----------------------------------------------------------------------------------
+
+
+def test_rectify_pair_is_the_pipelines_pair(seven_scenes, tmp_path):
+    """The same real pair through preprocess and through rectify_pair: the same pose, the same
+    stored frames, bit for bit."""
+    from weakrect.preprocess.worker import _pair_seed
+
+    seq = tmp_path / "raw" / "kitchen"
+    seq.mkdir(parents=True)
+    names = ["frame-000030.color.jpg", "frame-000040.color.jpg"]
+    for name in names + ["camera-intrinsics.txt"]:
+        shutil.copy(seven_scenes / name, seq / name)
+    cfg = PreprocessConfig.from_dict({"sampling": {"every": 1, "k": 1}, "pose": {"rotations": "pairwise"}})
+    manifest = preprocess(seq, tmp_path / "out", cfg, jobs=1)
+    assert manifest["num_pairs"] == 1
+    [(path, group)] = list(iter_pair_refs(tmp_path / "out"))
+    with h5py.File(path) as f:
+        stored = shards.read_pair(f, group)
+        num_inliers = int(f[group].attrs["num_inliers"])
+    K = load_intrinsics_file(seq / "camera-intrinsics.txt")
+    images = [read_frame_strict(seq / n) for n in names]
+    result = weakrect.rectify_pair(*images, K, config=cfg, seed=_pair_seed("kitchen", *names))
+    assert result.kept and result.reason is None
+    assert np.array_equal(result.R, stored["R"]) and np.array_equal(result.t, stored["t"])
+    assert np.array_equal(result.image0, stored["image0"]) and np.array_equal(result.image1, stored["image1"])
+    assert np.allclose(result.K, stored["K"]) and np.allclose(result.R1 @ result.R @ result.R0.T, np.eye(3))
+    # and the pose agrees with the ground truth as the pipeline's does (depth-camera poses: ~1 deg)
+    R_gt = gt_relative(seven_scenes, *names)[0]
+    assert rotation_angle_deg(result.R @ R_gt.T) < 1.5
+    assert result.measurements["num_inliers"] == num_inliers
+
+
+def test_rectify_pair_reports_a_rejection_and_bad_input():
+    rng = np.random.default_rng(0)
+    noise = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    other = np.ascontiguousarray(noise[::-1, ::-1])  # no geometric relation to the first
+    result = weakrect.rectify_pair(noise, other, K)
+    assert not result.kept and result.reason in ("too_few_matches", "estimation_failed", "too_few_inliers")
+    assert result.image0 is None and result.image1 is None
+    with pytest.raises(InputError):
+        weakrect.rectify_pair(noise.astype(np.float32), other, K)
+    with pytest.raises(InputError):
+        weakrect.rectify_pair(noise, other[:100], K)
+    with pytest.raises(InputError):
+        weakrect.rectify_pair(noise, other, K, filter_min_matches=5)

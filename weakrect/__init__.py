@@ -11,7 +11,15 @@ torch nor h5py:
 from ._version import __version__
 
 # The names weakrect.api provides, imported by __getattr__ on first access.
-_API = ("PairDataset", "RelativePose", "WeakrectDataset", "estimate_relative_pose", "open_dataset")
+_API = (
+    "PairDataset",
+    "RectifiedPair",
+    "RelativePose",
+    "WeakrectDataset",
+    "estimate_relative_pose",
+    "open_dataset",
+    "rectify_pair",
+)
 
 __all__ = ["__version__", *_API]
 
