@@ -19,3 +19,11 @@ class ConfigError(InputError):
 
 class DatasetError(WeakrectError):
     """A weakrect dataset is missing, damaged or inconsistent with its manifest."""
+
+
+class MatcherUnavailableError(ConfigError):
+    """The ratio-test engine asked for (``--matcher int8``) cannot run in this process. Exit code 2."""
+
+
+class OutputBusyError(InputError):
+    """OUTPUT is locked by another weakrect run that is still working in it. Exit code 2."""

@@ -28,8 +28,9 @@ def _angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
-def _flow_means(K, R, t, u, v, d):
-    """Mean |rotational| and |translational| flow of pixels (u, v) with depth d, written out by hand."""
+def _flow_means(K, R, t, u, v, d, scale=(1.0, 1.0)):
+    """Mean |rotational| and |translational| flow of pixels (u, v) with depth d, written out by hand; each
+    flow component divided by ``scale`` (x, y) first (stored-to-source focal ratios: source pixels)."""
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     X = np.stack([(u - cx) / fx * d, (v - cy) / fy * d, d])
     Y = R @ X + t[:, None]
@@ -37,7 +38,11 @@ def _flow_means(K, R, t, u, v, d):
     ray = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)])
     Z = R @ ray
     ru, rv = fx * Z[0] / Z[2] + cx, fy * Z[1] / Z[2] + cy
-    return float(np.mean(np.hypot(ru - u, rv - v))), float(np.mean(np.hypot(fu - ru, fv - rv)))
+    sx, sy = scale
+    return (
+        float(np.mean(np.hypot((ru - u) / sx, (rv - v) / sy))),
+        float(np.mean(np.hypot((fu - ru) / sx, (fv - rv) / sy))),
+    )
 
 
 def _independent_original(seq: Path, every: int = 10):
@@ -132,7 +137,10 @@ def test_7scenes_rectified_with_gt_root(seven_scenes, dataset_7s, original_7s):
         u, v, su, sv, dz = u[ok], v[ok], su[ok], sv[ok], dz[ok] / 1000.0
         X0 = dz * (np.linalg.inv(K7) @ np.stack([su, sv, np.ones_like(su)]).astype(float))
         z = (p["R0"] @ X0)[2]
-        rot, trans = _flow_means(p["K"], R, t, u, v, z)
+        # measured in the stored image, reported in source pixels (stats.json's flow_unit)
+        scale = (p["K"][0, 0] / K7[0, 0], p["K"][1, 1] / K7[1, 1])
+        rot, trans = _flow_means(p["K"], R, t, u, v, z, scale)
+        assert s["flow_unit"] == "source_px"
         assert got["rot_flow_px"] == pytest.approx(rot, rel=0.05, abs=0.2)
         assert got["trans_flow_px"] == pytest.approx(trans, rel=0.05, abs=0.2)
 

@@ -60,7 +60,9 @@ def table(stats: dict[str, Any], compare: dict[str, Any] | None = None) -> str:
 @click.option("--num-samples", default=2000, help="Random valid-depth pixels per pair (0 = all).")
 @click.option("--seed", default=0, help="Seed of the pixel sampling.")
 @click.option("--bins", default=30, help="Histogram bins.")
-@click.option("--max-flow", type=float, default=None, help="Histogram upper edge in px (default: from the data).")
+@click.option(
+    "--max-flow", type=float, default=None, help="Histogram upper edge in source px (default: from the data)."
+)
 @click.option("--max-pairs", default=0, help="Measure at most N pairs (0 = all).")
 @click.option(
     "--intrinsics", default=None, help="fx,fy,cx,cy or a 3x3 file for raw sequences (default: each sequence's file)."
@@ -69,7 +71,7 @@ def table(stats: dict[str, Any], compare: dict[str, Any] | None = None) -> str:
     "--compare",
     type=click.Path(path_type=str),
     default=None,
-    help="Another run's stats.json to overlay in the figure and the table.",
+    help="Another run's stats.json to overlay in the figure and the table (both in source px).",
 )
 @click.option("--label", default=None, help="Name of this run in the figure (default: from the source kind).")
 def stats_command(
@@ -94,6 +96,13 @@ def stats_command(
       raw sequences with ground truth (7-Scenes, TUM RGB-D, KITTI poses.txt): adjacent key frames
       a weakrect dataset with --gt-root: the ground truth left in the rectified cameras
       a dataset or raw sequences without ground truth: matched inliers, re-estimated rotation
+
+    Flows are in source-frame pixels whatever the source: a dataset's pairs are measured in the stored
+    images and scaled by the source/stored focal-length ratio, so a run over raw 640x480 frames and one
+    over the 320x256 pairs made from them (--compare) are on one scale; stats.json says so
+    ("flow_unit": "source_px"). A dataset is measured with the matching, pose and --distortion settings
+    of its manifest.
+
     Writes OUT/stats.json, OUT/stats.png and prints a table.
     """
     K = parse_intrinsics_option(intrinsics) if intrinsics else None
@@ -114,4 +123,5 @@ def stats_command(
     )
     cmp = result.pop("_compare")
     click.echo(table(result, cmp))
+    click.echo("flows in source-frame pixels")
     click.echo(f"wrote {Path(out) / 'stats.json'} and {Path(out) / 'stats.png'}")

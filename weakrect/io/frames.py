@@ -1,7 +1,8 @@
 """Colour frames: which files are frames, their order, their size, decoding, and the size check.
 
-EXIF orientation is decoded as OpenCV applies it today (``IMREAD_COLOR``); see issue 11 for the rule
-that will keep frames in the sensor's orientation, where their intrinsics belong.
+EXIF orientation is never applied: a frame is decoded in the sensor's orientation
+(``IMREAD_IGNORE_ORIENTATION``), which is where its intrinsics belong and the size its header states,
+so a phone JPEG tagged "rotate 90" keeps the K and the size of the rest of its sequence.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import numpy as np
 from ..errors import InputError
 
 FRAME_EXTS = {".jpg", ".jpeg", ".png"}
+# How every frame is decoded: colour, EXIF orientation ignored (frames stay in the sensor's frame, as K is).
+DECODE_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
 # Non-colour images that sit beside frames in common RGB-D layouts (7-Scenes, TUM, ScanNet, ...).
 _NON_COLOUR = re.compile(
     r"(^|[._-])(depth|disp|disparity|mask|normal|normals|seg|label|labels|conf|confidence|ir)([._-]|\d|$)", re.I
@@ -68,7 +71,9 @@ def check_frame_size(path: Path | str, size: tuple[int, int], expected: tuple[in
 
 
 def image_size_from_header(path: Path) -> tuple[int, int] | None:
-    """(width, height) read from a PNG or JPEG header without decoding; None if unreadable."""
+    """(width, height) read from a PNG or JPEG header without decoding; None if unreadable.
+
+    This is the stored (sensor) size, EXIF orientation not applied, as :func:`read_frame` decodes."""
     try:
         with open(path, "rb") as f:
             head = f.read(26)
@@ -103,14 +108,15 @@ def image_size_from_header(path: Path) -> tuple[int, int] | None:
 
 
 def read_frame(path: Path) -> np.ndarray | None:
-    """Decode a frame as uint8 RGB (H, W, 3); grayscale becomes RGB. None when corrupt or empty."""
+    """Decode a frame as uint8 RGB (H, W, 3) in the sensor's orientation (EXIF orientation ignored);
+    grayscale becomes RGB. None when corrupt or empty."""
     try:
         data = np.fromfile(path, dtype=np.uint8)
     except OSError:
         return None
     if data.size == 0:
         return None
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    image = cv2.imdecode(data, DECODE_FLAGS)
     if image is None or image.size == 0:
         return None
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

@@ -1,11 +1,16 @@
-"""Video input: streamed decoding of every ``every``-th frame, frame names, and the lossless key-frame
-cache a preprocess run reads its video key frames from."""
+"""Video input: streamed decoding of every ``every``-th frame, frame names, a video's fingerprint, the
+lossless key-frame cache a preprocess run reads its video key frames from, and the small record of a
+video's key frames and frame count that lets a rerun skip decoding it."""
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
+import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -15,6 +20,7 @@ from . import atomic
 from .frames import check_frame_size
 
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".m4v"}
+FINGERPRINT_CHUNK = 1 << 20  # bytes hashed at each end of a video for its fingerprint
 
 
 def is_video_file(path: Path) -> bool:
@@ -26,12 +32,9 @@ def video_frame_name(index: int) -> str:
     return f"{index:06d}"
 
 
-def iter_video_frames(path: Path, every: int) -> Iterator[tuple[int, np.ndarray]]:
-    """Stream ``(index, rgb)`` for every ``every``-th frame of a video, one frame in memory at a time.
-
-    Frames in between are grabbed without decoding to colour. Raises InputError if the file
-    cannot be opened as a video.
-    """
+def _scan_video(path: Path, every: int) -> Iterator[tuple[int, np.ndarray | None]]:
+    """``(index, rgb)`` for every ``every``-th frame of a video and ``(index, None)`` for each frame in
+    between (grabbed, not decoded to colour), to the video's end. InputError if it cannot be opened."""
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise InputError(f"video {path}: cannot be opened or decoded")
@@ -46,9 +49,22 @@ def iter_video_frames(path: Path, every: int) -> Iterator[tuple[int, np.ndarray]
                 yield index, cv2.cvtColor(frame, code)
             elif not cap.grab():
                 break
+            else:
+                yield index, None
             index += 1
     finally:
         cap.release()
+
+
+def iter_video_frames(path: Path, every: int) -> Iterator[tuple[int, np.ndarray]]:
+    """Stream ``(index, rgb)`` for every ``every``-th frame of a video, one frame in memory at a time.
+
+    Frames in between are grabbed without decoding to colour. Raises InputError if the file
+    cannot be opened as a video.
+    """
+    for index, frame in _scan_video(path, every):
+        if frame is not None:
+            yield index, frame
 
 
 def probe_video_size(path: Path) -> tuple[int, int]:
@@ -58,34 +74,82 @@ def probe_video_size(path: Path) -> tuple[int, int]:
     raise InputError(f"video {path}: no frame could be decoded")
 
 
+def video_fingerprint(path: Path, chunk: int = FINGERPRINT_CHUNK) -> dict[str, Any]:
+    """What identifies a video file's content without reading it all: its size, its modification time
+    (ns) and a SHA-256 of its size and its first and last ``chunk`` bytes. InputError if unreadable."""
+    try:
+        st = path.stat()
+        digest = hashlib.sha256(str(st.st_size).encode())
+        with open(path, "rb") as f:
+            digest.update(f.read(chunk))
+            if st.st_size > chunk:
+                f.seek(max(chunk, st.st_size - chunk))
+                digest.update(f.read(chunk))
+    except OSError as exc:
+        raise InputError(f"video {path}: cannot be read: {exc}") from exc
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest.hexdigest()}
+
+
+def read_key_frame_record(record: Path, video: Path, every: int) -> tuple[list[str], int] | None:
+    """The key frames' names and the video's frame count that :func:`cache_key_frames` recorded in
+    ``record``, when it recorded them for this very video (its :func:`video_fingerprint`) at this
+    ``every``; None otherwise (no record, a damaged one, or another video or ``every``)."""
+    try:
+        info = json.loads(record.read_text())
+        if info.get("video") == video_fingerprint(video) and info.get("every") == every:
+            return [str(n) for n in info["names"]], int(info["num_frames"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        pass
+    return None
+
+
 def cache_key_frames(
-    video: Path, every: int, size: tuple[int, int], cache: Path, on_frame: Callable[[int], None] | None = None
+    video: Path,
+    every: int,
+    size: tuple[int, int],
+    cache: Path,
+    on_frame: Callable[[int], None] | None = None,
+    record: Path | None = None,
 ) -> tuple[list[str], int]:
     """Decode a video's key frames once into lossless PNGs under ``cache`` (streamed; a finished cache
-    is reused). Returns the key frames' names and the number of frames decoded.
+    of this very video is reused). Returns the key frames' names and the video's number of frames
+    (every frame, not only up to the last key frame).
 
+    ``record``: a small file, outside the cache, that keeps the names and the frame count with the
+    video's fingerprint once the decode is done (read back by :func:`read_key_frame_record`).
     Raises InputError when a frame's size differs from ``size`` (width, height).
     """
+    fingerprint = video_fingerprint(video)
     done = cache / "done.json"
+    info = None
     if done.is_file():
-        info = json.loads(done.read_text())
-        return info["names"], int(info["decoded_until"])
-    cache.mkdir(parents=True, exist_ok=True)
-    names, count = [], 0
-    for index, frame in iter_video_frames(video, every):
-        check_frame_size(f"{video} (frame {index})", (frame.shape[1], frame.shape[0]), size, video.name)
-        name = video_frame_name(index)
-        ok, png = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-        if not ok:
-            raise InputError(f"video {video}: frame {index} cannot be encoded for the key-frame cache")
-        with atomic.atomic_path(cached_frame_path(cache, name), durable=False) as tmp:
-            tmp.write_bytes(png.tobytes())
-        names.append(name)
-        count = index + 1
-        if on_frame is not None:
-            on_frame(count)
-    atomic.write_json(done, {"names": names, "decoded_until": count}, indent=None)
-    return names, count
+        with contextlib.suppress(OSError, ValueError):
+            info = json.loads(done.read_text())
+    if not (isinstance(info, dict) and info.get("video") == fingerprint and info.get("every") == every):
+        if cache.is_dir():  # another video's or another every's frames, or an unfinished decode
+            shutil.rmtree(cache)
+        cache.mkdir(parents=True, exist_ok=True)
+        names, count = [], 0
+        for index, frame in _scan_video(video, every):
+            count = index + 1
+            if frame is None:
+                continue
+            check_frame_size(f"{video} (frame {index})", (frame.shape[1], frame.shape[0]), size, video.name)
+            name = video_frame_name(index)
+            ok, png = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            if not ok:
+                raise InputError(f"video {video}: frame {index} cannot be encoded for the key-frame cache")
+            with atomic.atomic_path(cached_frame_path(cache, name), durable=False) as tmp:
+                tmp.write_bytes(png.tobytes())
+            names.append(name)
+            if on_frame is not None:
+                on_frame(count)
+        info = {"video": fingerprint, "every": every, "names": names, "num_frames": count}
+        atomic.write_json(done, info, indent=None)
+    if record is not None:
+        record.parent.mkdir(parents=True, exist_ok=True)
+        atomic.write_json(record, info, indent=None)
+    return list(info["names"]), int(info["num_frames"])
 
 
 def cached_frame_path(cache: Path, name: str) -> Path:

@@ -5,6 +5,7 @@ Keypoints are pixel coordinates in the (distorted) source frame, OpenCV conventi
 
 from __future__ import annotations
 
+import platform
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -12,6 +13,7 @@ import cv2
 import numpy as np
 
 from ..config import check, setting
+from ..errors import MatcherUnavailableError
 from ..io import atomic
 
 
@@ -144,12 +146,14 @@ def ratio_test_matches(f0: Features, f1: Features, ratio: float, engine: str = "
     stays in cache. A match is kept when its nearest distance is below ``ratio`` times the second
     nearest (Lowe's test on distances). SIFT descriptors are whole numbers below 256, so every
     product and partial sum is an integer below 2^24: both engines, ``float32`` (a BLAS product)
-    and ``int8`` (oneDNN's integer product through torch; float32 where that is unavailable),
-    give exactly the same matches.
+    and ``int8`` (oneDNN's integer product through torch), give exactly the same matches. ``int8``
+    where that engine cannot run is a MatcherUnavailableError, never a silent float32.
     """
+    if engine not in ENGINES:
+        raise ValueError(f"unknown ratio-test engine {engine!r}; one of {', '.join(ENGINES)}")
     if len(f0) == 0 or len(f1) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    int8 = int8_engine() if engine == "int8" else None
+    int8 = require_int8_engine() if engine == "int8" else None
     nearest, best, second = (int8.nearest_two if int8 else _nearest_two_float32)(f0, f1)
     keep = np.maximum(best, 0.0) < (ratio * ratio) * np.maximum(second, 0.0)
     return np.column_stack([np.flatnonzero(keep), nearest[keep]]).astype(np.int64)
@@ -284,23 +288,37 @@ class _OneDNNInt8:
         return bool(np.array_equal(got.astype(np.int64), expected)) and np.array_equal(got, expected.astype(np.float32))
 
 
-_ENGINE: list = []  # [engine or None], decided once per process
+_ENGINE: list = []  # [engine or None, why None], decided once per process
 
 
 def int8_engine() -> _OneDNNInt8 | None:
-    """oneDNN's exact int8 product when torch offers it and it passes its self-test, else None."""
+    """oneDNN's exact int8 product when torch offers it and it passes its self-test, else None (see
+    :func:`require_int8_engine` for a caller that asked for it)."""
     if not _ENGINE:
-        engine = None
+        engine, why = None, None
         try:
             import torch
 
             candidate = _OneDNNInt8(torch)
             if candidate.self_test():
                 engine = candidate
-        except Exception:  # no torch, no oneDNN int8 kernels, or an API that moved: BLAS it is
-            engine = None
-        _ENGINE.append(engine)
+            else:
+                why = "torch's oneDNN int8 product failed its exactness self-test on this CPU"
+        except Exception as exc:  # no torch, no oneDNN int8 kernels, or an API that moved
+            why = f"torch's oneDNN int8 product is not available ({type(exc).__name__}: {exc})"
+        _ENGINE[:] = [engine, why]
     return _ENGINE[0]
+
+
+def require_int8_engine() -> _OneDNNInt8:
+    """:func:`int8_engine`, or MatcherUnavailableError saying why it cannot run in this process."""
+    engine = int8_engine()
+    if engine is None:
+        why = _ENGINE[1] if len(_ENGINE) > 1 and _ENGINE[1] else "the int8 engine is not available"
+        raise MatcherUnavailableError(
+            f"--matcher int8: {why} (on {platform.node()}); use --matcher float32 (identical output) or auto"
+        )
+    return engine
 
 
 def gms_filter(f0: Features, f1: Features, matches: np.ndarray, config: MatchingConfig) -> np.ndarray:

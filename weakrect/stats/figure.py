@@ -47,9 +47,9 @@ def plot(stats: dict[str, Any], path: str | os.PathLike, compare: dict[str, Any]
                 color=colour,
                 linestyle=style,
                 linewidth=1.5,
-                label=f"{label} {what} (mean {_fmt(mean, '.1f')} px)",
+                label=f"{label} {what} (mean {_fmt(mean, '.1f')} source px)",
             )
-    ax.set_xlabel("mean flow magnitude per pair (px)")
+    ax.set_xlabel("mean flow magnitude per pair (source-frame px)")
     ax.set_ylabel("pairs")
     ax.set_title("   |   ".join(_title_part(s) for s, _ in runs), fontsize=10)
     ax.legend(fontsize=8)

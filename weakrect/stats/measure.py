@@ -7,9 +7,16 @@ and intrinsics K, and a pixel x0 of the first frame with depth d:
 * rotational flow:    ``H x0 - x0`` with ``H = K R inv(K)`` (independent of depth)
 * translational flow: full minus rotational (as vectors)
 
-Per pair, the magnitudes (pixels) are averaged over randomly sampled first-frame pixels with valid
-depth (seeded; ``num_samples=0`` takes every valid pixel). Dataset figures are means over pairs; the
+Per pair, the magnitudes are averaged over randomly sampled first-frame pixels with valid depth
+(seeded; ``num_samples=0`` takes every valid pixel). Dataset figures are means over pairs; the
 histogram counts per-pair mean magnitudes, as the paper's figure does.
+
+Unit (``FLOW_UNIT``, recorded in ``stats.json``): source pixels, the pixels of the source frames at the
+source camera's focal length, whatever the source. Raw sources are measured in their frames. A
+dataset's pairs are measured in the stored images and divided, per axis, by the stored-to-source
+focal-length ratio (``K[0,0] / K_source[0,0]``, ``K[1,1] / K_source[1,1]``): the flow the rectified pair
+would have at the source's resolution. So raw 640x480 frames and the 320x256 pairs made from them
+(``--compare``) are on one scale.
 
 Three sources, detected automatically:
 
@@ -19,11 +26,14 @@ Three sources, detected automatically:
 ``dataset_gt``
     a weakrect dataset plus ``gt_root``: each stored pair's ground truth expressed in the rectified
     cameras, ``R' = R1 R_gt R0^T``, ``t' = R1 t_gt``, flows in the stored images with the stored K
-    (the paper's "Rectified").
+    (the paper's "Rectified"). Source pixels with valid depth are undistorted with the dataset's
+    ``--distortion`` (its manifest) before ``H0``, which is defined on undistorted pixels, takes them
+    into the stored image.
 ``matches``
     a weakrect dataset or raw sequences without ground truth: inlier correspondences and the
     estimated rotation (rotational ``H x0 - x0``, translational ``x1 - H x0``); for a dataset the
-    rotation is re-estimated from the stored images, showing how much rotation is really left.
+    rotation is re-estimated from the stored images with the matching and pose settings the dataset
+    was made with (its manifest), showing how much rotation is really left.
 """
 
 from __future__ import annotations
@@ -36,20 +46,27 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..config import merge
 from ..dataset import shards
-from ..dataset.manifest import MANIFEST
+from ..dataset.manifest import MANIFEST, load_manifest
 from ..dataset.reader import walk_pairs
-from ..errors import DatasetError, InputError
+from ..errors import ConfigError, DatasetError, InputError
 from ..geometry import rotation_flow_split
 from ..io.frames import read_frame
 from ..io.groundtruth import GTSequence, detect_layout, find_gt_sequences, load_gt_sequence
 from ..io.sequences import discover_sequences, walk_folders
 from ..preprocess.matching import MatchingConfig, extract_features, match_pair
 from ..preprocess.pose import PoseConfig, estimate_pose
+from ..preprocess.rectify import undistort_points
 from .pairs import PairStats, pair_stats
 from .summary import histogram, summarise
 
 SOURCES = ("raw_gt", "dataset_gt", "matches")
+FLOW_UNIT = "source_px"
+FLOW_UNIT_NOTE = (
+    "flow magnitudes in source-frame pixels: a dataset's pairs are measured in the stored images and "
+    "divided per axis by the stored/source focal-length ratio, so raw frames and stored pairs compare"
+)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -85,6 +102,13 @@ def sample_valid_pixels(valid: np.ndarray, num_samples: int, rng: np.random.Gene
         idx = np.sort(rng.choice(len(xs), size=num_samples, replace=False))
         xs, ys = xs[idx], ys[idx]
     return np.column_stack([xs, ys]).astype(np.float64)
+
+
+def to_source_px(flow: np.ndarray, K: np.ndarray, K_source: np.ndarray) -> np.ndarray:
+    """Flow vectors (N, 2) in pixels of images with intrinsics ``K`` (stored) in source pixels: each axis
+    divided by its focal-length ratio to ``K_source``."""
+    scale = np.array([K[0, 0] / K_source[0, 0], K[1, 1] / K_source[1, 1]], np.float64)
+    return np.asarray(flow, np.float64) / scale
 
 
 # ---------------------------------------------------------------------------------------------
@@ -138,6 +162,21 @@ def _resolve_gt(cache: dict, gt_root: Path, name: str, depth_scale, intrinsics) 
     )
 
 
+def dataset_settings(dataset: Path) -> tuple[MatchingConfig, PoseConfig, np.ndarray | None]:
+    """The matching and pose settings and the lens distortion (None: none) a dataset was made with, from
+    its manifest; DatasetError when the manifest is missing or its settings do not load."""
+    manifest = load_manifest(dataset)
+    config = manifest.get("config") or {}
+    try:
+        mcfg = merge(MatchingConfig, config.get("matching"))
+        pcfg = merge(PoseConfig, config.get("pose"))
+    except ConfigError as exc:
+        raise DatasetError(f"{dataset / MANIFEST}: its settings do not load in this weakrect: {exc}") from exc
+    dist = (manifest.get("options") or {}).get("distortion")
+    dist = None if dist is None else np.asarray(dist, np.float64)
+    return mcfg, pcfg, dist if dist is not None and np.any(dist) else None
+
+
 def _dataset_refs(dataset: Path, max_pairs: int) -> Iterator[tuple[int, dict[str, Any]]]:
     for k, (h5, _, group) in enumerate(walk_pairs(dataset)):
         if max_pairs and k >= max_pairs:
@@ -154,8 +193,10 @@ def dataset_gt_pairs(
     depth_scale: float | None = None,
     intrinsics: np.ndarray | None = None,
 ) -> Iterator[PairStats]:
-    """The paper's "Rectified": each stored pair's ground truth in the rectified cameras and stored images."""
+    """The paper's "Rectified": each stored pair's ground truth in the rectified cameras and stored images,
+    in source pixels (``to_source_px``)."""
     cache: dict[str, GTSequence] = {}
+    dist = dataset_settings(dataset)[2]
     for k, p in _dataset_refs(dataset, max_pairs):
         if "H0" not in p:
             raise DatasetError(
@@ -170,18 +211,19 @@ def dataset_gt_pairs(
         h, w = p["image0"].shape[:2]
         depth = s.depth(i)
         valid = np.isfinite(depth) & (depth > 0)
-        src = sample_valid_pixels(valid, 0, _rng(seed, k))
-        q = H0 @ np.vstack([src.T, np.ones(len(src))])
+        src = sample_valid_pixels(valid, 0, _rng(seed, k))  # pixels of the (distorted) source frame
+        und = undistort_points(src, Ks, dist)  # H0 is defined on undistorted source pixels
+        q = H0 @ np.vstack([und.T, np.ones(len(und))])
         q = (q[:2] / q[2:]).T
         inside = (q[:, 0] >= -0.5) & (q[:, 0] <= w - 0.5) & (q[:, 1] >= -0.5) & (q[:, 1] <= h - 0.5)
-        src, q = src[inside], q[inside]
+        src, und, q = src[inside], und[inside], q[inside]
         if num_samples and len(src) > num_samples:
             idx = np.sort(_rng(seed, k).choice(len(src), size=num_samples, replace=False))
-            src, q = src[idx], q[idx]
+            src, und, q = src[idx], und[idx], q[idx]
         d = depth[src[:, 1].astype(int), src[:, 0].astype(int)]
-        X0 = d[None, :] * (np.linalg.inv(Ks) @ np.vstack([src.T, np.ones(len(src))]))
+        X0 = d[None, :] * (np.linalg.inv(Ks) @ np.vstack([und.T, np.ones(len(und))]))
         z = (R0 @ X0)[2]  # depth in the rectified camera 0
-        rot, trans = gt_flows(K, R, t, q, z)
+        rot, trans = (to_source_px(f, K, Ks) for f in gt_flows(K, R, t, q, z))
         ps = pair_stats(p["sequence"], p["frame0"], p["frame1"], R, t, rot, trans, True)
         if ps:
             yield ps
@@ -197,7 +239,10 @@ def _match_one(
     seed: int,
     mcfg: MatchingConfig,
     pcfg: PoseConfig,
+    K_source: np.ndarray | None = None,
 ) -> PairStats | None:
+    """Matched inliers' flows of one pair, in the images' pixels, or in source pixels when the images
+    are stored ones made from frames with intrinsics ``K_source``."""
     g0, g1 = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (img0, img1))
     a, b = extract_features(g0, mcfg), extract_features(g1, mcfg)
     m = match_pair(a, b, mcfg)
@@ -209,14 +254,33 @@ def _match_one(
         return None
     inl = pose.inlier_mask
     rot, trans = rotation_flow_split(p0[inl], p1[inl], K, pose.R)
+    if K_source is not None:
+        rot, trans = to_source_px(rot, K, K_source), to_source_px(trans, K, K_source)
     return pair_stats(seq, f0, f1, pose.R, pose.t, rot, trans, False)
 
 
 def dataset_match_pairs(dataset: Path, seed: int, max_pairs: int = 0) -> Iterator[PairStats]:
-    """A dataset without ground truth: the rotation left, re-estimated from the stored images."""
-    mcfg, pcfg = MatchingConfig(), PoseConfig()
+    """A dataset without ground truth: the rotation left, re-estimated from the stored images with the
+    dataset's own matching and pose settings; flows in source pixels."""
+    mcfg, pcfg, _ = dataset_settings(dataset)  # the stored images are undistorted already
     for k, p in _dataset_refs(dataset, max_pairs):
-        ps = _match_one(p["image0"], p["image1"], p["K"], p["sequence"], p["frame0"], p["frame1"], seed + k, mcfg, pcfg)
+        if "K_source" not in p:
+            raise DatasetError(
+                f"{dataset}: pair {p['sequence']} {p['frame0']}-{p['frame1']} has no K_source "
+                f"(needed to express its flows in source pixels)"
+            )
+        ps = _match_one(
+            p["image0"],
+            p["image1"],
+            p["K"],
+            p["sequence"],
+            p["frame0"],
+            p["frame1"],
+            seed + k,
+            mcfg,
+            pcfg,
+            p["K_source"],
+        )
         if ps:
             yield ps
 
@@ -301,6 +365,8 @@ def compute_stats(
         "input": input_kind,
         "path": str(src),
         "gt_root": str(gt_root) if gt_root else None,
+        "flow_unit": FLOW_UNIT,
+        "flow_unit_note": FLOW_UNIT_NOTE,
         **summarise(pairs),
         "histogram": histogram(pairs, bins, max_flow),
         "sequences": per_seq,

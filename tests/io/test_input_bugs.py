@@ -1,0 +1,288 @@
+"""Input bugs of issue 11: EXIF orientation, a video's identity, resume without decoding, the int8 matcher
+decided once, and the lock on OUTPUT."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from weakrect.cli import main
+from weakrect.dataset import reader, shards
+from weakrect.errors import ConfigError, MatcherUnavailableError, OutputBusyError
+from weakrect.io import frames, video
+from weakrect.preprocess import PreprocessConfig, driver, matching, output, preprocess
+
+FAST = {
+    "sampling": {"every": 1, "unit_size": 1},
+    "rectify": {"width": 160, "height": 128},
+    "filter": {"min_matches": 40, "min_inliers": 30},
+}
+FAST_ARGS = ["--every", "1", "--unit-size", "1", "--size", "160x128", "--min-matches", "40", "--min-inliers", "30"]
+FAST_ARGS += ["-q"]
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _fast():
+    return PreprocessConfig.from_dict(FAST)
+
+
+def _pairs(dataset: Path) -> list[tuple]:
+    out = []
+    for path, group in reader.iter_pair_refs(dataset):
+        with h5py.File(path, "r") as f:
+            p = shards.read_pair(f, group)
+        out.append((p["frame0"], p["frame1"], p["image0"].tobytes(), p["R"].tobytes()))
+    return out
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. EXIF orientation
+
+
+def _with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
+    """A JPEG with a minimal APP1 Exif segment (big-endian TIFF, IFD0 holding only Orientation) after SOI."""
+    assert jpeg[:2] == b"\xff\xd8"
+    entry = struct.pack(">HHIHH", 0x0112, 3, 1, orientation, 0)  # tag, SHORT, count 1, value, padding
+    tiff = b"MM\x00\x2a" + struct.pack(">I", 8) + struct.pack(">H", 1) + entry + struct.pack(">I", 0)
+    payload = b"Exif\x00\x00" + tiff
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + jpeg[2:]
+
+
+def test_exif_rotated_jpeg_decodes_in_the_sensor_frame(tmp_path):
+    rng = np.random.default_rng(0)
+    bgr = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    plain = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    path = tmp_path / "phone.jpg"
+    path.write_bytes(_with_exif_orientation(plain, 6))  # "rotate 90 CW to display"
+    # the tag is real: OpenCV's default decode turns the image
+    assert cv2.imdecode(np.frombuffer(path.read_bytes(), np.uint8), cv2.IMREAD_COLOR).shape == (64, 48, 3)
+    assert frames.image_size_from_header(path) == (64, 48)
+    rgb = frames.read_frame(path)
+    assert rgb.shape == (48, 64, 3)  # the header's size: the sensor's frame, where K belongs
+    expected = cv2.cvtColor(cv2.imdecode(np.frombuffer(plain, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(rgb, expected)
+    assert frames.read_frame_strict(path).shape == (48, 64, 3)
+
+
+def test_exif_rotated_phone_sequence_is_paired_with_its_k(small_synthetic, tmp_path):
+    """Every frame tagged "rotate 90" (a phone held upright): no "mixed sizes", and poses estimated
+    with the sequence's K match the ground truth."""
+    seq = tmp_path / "phone"
+    seq.mkdir()
+    for png in sorted(small_synthetic["dir"].glob("*.color.png")):
+        jpeg = cv2.imencode(".jpg", cv2.imread(str(png)), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+        (seq / png.name.replace(".png", ".jpg")).write_bytes(_with_exif_orientation(jpeg, 6))
+    shutil.copy(small_synthetic["dir"] / "camera-intrinsics.txt", seq)
+    manifest = preprocess(seq, tmp_path / "ds", _fast())
+    entry = manifest["sequences"][0]
+    assert entry["image_size"] == [320, 240] and manifest["num_pairs"] >= 5
+    poses = small_synthetic["poses"]
+    for f0, f1, _, R in _pairs(tmp_path / "ds"):
+        R = np.frombuffer(R).reshape(3, 3)
+        i, j = (int(f.split("-")[1].split(".")[0]) for f in (f0, f1))
+        R_gt = (np.linalg.inv(poses[j]) @ poses[i])[:3, :3]
+        assert _angle_deg(R @ R_gt.T) < 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Videos: fingerprint, record, frame count
+
+
+def _write_video(path: Path, images: list[np.ndarray], size=(320, 240)) -> Path:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, size)
+    if not writer.isOpened():
+        pytest.skip("this OpenCV build cannot write mp4")
+    for image in images:
+        writer.write(image)
+    writer.release()
+    return path
+
+
+@pytest.fixture
+def clip(small_synthetic, tmp_path) -> Path:
+    images = [cv2.imread(str(p)) for p in sorted(small_synthetic["dir"].glob("*.color.png"))]
+    shutil.copy(small_synthetic["dir"] / "camera-intrinsics.txt", tmp_path / "clip.cam.txt")
+    return _write_video(tmp_path / "clip.mp4", images)
+
+
+def test_video_fingerprint_sees_size_mtime_and_content(tmp_path):
+    a, b = tmp_path / "a.mp4", tmp_path / "b.mp4"
+    data = bytes(np.random.default_rng(1).integers(0, 256, 3 * video.FINGERPRINT_CHUNK, dtype=np.uint8))
+    a.write_bytes(data)
+    b.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))  # same size, one byte of the tail differs
+    stat = a.stat()
+    os.utime(b, ns=(stat.st_atime_ns, stat.st_mtime_ns))  # same modification time too
+    fa, fb = video.video_fingerprint(a), video.video_fingerprint(b)
+    assert fa["size"] == fb["size"] and fa["mtime_ns"] == fb["mtime_ns"] and fa["sha256"] != fb["sha256"]
+    assert video.video_fingerprint(a) == fa
+    os.utime(a, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
+    assert video.video_fingerprint(a)["mtime_ns"] != fa["mtime_ns"]
+
+
+def test_another_video_at_the_same_path_is_not_taken_for_the_old_one(clip, small_synthetic, tmp_path):
+    out = tmp_path / "ds"
+    preprocess(clip, out, _fast())
+    first = _pairs(out)
+    # the same path, the same size of frames and number of them, other content (the frames reversed)
+    images = [cv2.imread(str(p)) for p in sorted(small_synthetic["dir"].glob("*.color.png"))][::-1]
+    _write_video(clip, images)
+    with pytest.raises(ConfigError, match="--overwrite"):
+        preprocess(clip, out, _fast())
+    preprocess(clip, out, _fast(), overwrite=True)
+    fresh = tmp_path / "fresh"
+    preprocess(clip, fresh, _fast())
+    assert _pairs(out) == _pairs(fresh) != first  # the new video's pairs, none of the old one's
+
+
+def test_key_frame_cache_counts_every_frame_and_records_it(small_synthetic, tmp_path):
+    src = [cv2.imread(str(p)) for p in sorted(small_synthetic["dir"].glob("*.color.png"))]
+    clip = _write_video(tmp_path / "long.mp4", [src[i % len(src)] for i in range(13)])
+    record = tmp_path / "state" / "long.json"
+    names, count = video.cache_key_frames(clip, 5, (320, 240), tmp_path / "cache", record=record)
+    assert names == ["000000", "000005", "000010"]
+    assert count == 13  # every frame, not only up to the last key frame (11)
+    assert video.read_key_frame_record(record, clip, 5) == (names, 13)
+    assert video.read_key_frame_record(record, clip, 4) is None  # another --every
+    _write_video(clip, src)  # another video at the same path
+    assert video.read_key_frame_record(record, clip, 5) is None
+
+
+def test_rerun_of_a_finished_video_run_decodes_nothing(clip, tmp_path, monkeypatch):
+    out = tmp_path / "ds"
+    first = preprocess(clip, out, _fast())
+    assert first["sequences"][0]["frames"] == 6
+    stored = _pairs(out)
+    reads = []
+    real = cv2.VideoCapture
+
+    class CountingCapture:
+        def __init__(self, *args):
+            self._cap = real(*args)
+
+        def read(self, *args):
+            ok, frame = self._cap.read(*args)
+            reads.append(ok)
+            return ok, frame
+
+        def __getattr__(self, name):
+            return getattr(self._cap, name)
+
+    monkeypatch.setattr(cv2, "VideoCapture", CountingCapture)
+    second = preprocess(clip, out, _fast())
+    assert sum(reads) <= 1  # at most the first frame, the input check before anything is written
+    for key in ("frames", "key_frames", "candidate_pairs", "kept_pairs", "image_size"):
+        assert second["sequences"][0][key] == first["sequences"][0][key]
+    assert _pairs(out) == stored  # every shard reused as it was
+    # a damaged shard is redone, which needs the key frames: the video is decoded again
+    victim = sorted((out / "shards").glob("*.h5"))[0]
+    victim.write_bytes(b"garbage")
+    reads.clear()
+    third = preprocess(clip, out, _fast())
+    assert sum(reads) >= 6 and third["num_pairs"] == first["num_pairs"]
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. The int8 matcher: decided once, in the main process
+
+
+@pytest.fixture
+def no_int8(monkeypatch):
+    monkeypatch.setattr(matching, "_ENGINE", [None, "simulated: no oneDNN int8 kernels"])
+
+
+def test_explicit_int8_that_cannot_run_is_refused_before_work(no_int8, small_synthetic, tmp_path):
+    out = tmp_path / "ds"
+    with pytest.raises(MatcherUnavailableError, match="int8"):
+        preprocess(small_synthetic["dir"], out, _fast(), matcher="int8", backend="sequential")
+    assert not list(out.glob("shards/*.h5")) and not (out / "manifest.json").exists()
+    r = CliRunner().invoke(
+        main,
+        ["preprocess", str(small_synthetic["dir"]), str(tmp_path / "ds2"), *FAST_ARGS, "--matcher", "int8"],
+    )
+    assert r.exit_code == 2 and "simulated: no oneDNN int8 kernels" in r.output and "float32" in r.output
+
+
+def test_auto_records_the_engine_it_used(no_int8, small_synthetic, tmp_path, monkeypatch):
+    monkeypatch.setattr(driver, "INT8_MIN_PAIRS_PER_WORKER", 0)  # long enough for int8, were it there
+    manifest = preprocess(small_synthetic["dir"], tmp_path / "ds", _fast(), matcher="auto", backend="sequential")
+    assert manifest["options"]["matcher"] == "float32" and manifest["num_pairs"] > 0
+
+
+def test_a_worker_never_falls_back_from_int8(no_int8):
+    rng = np.random.default_rng(0)
+    d = rng.integers(0, 256, (50, 128)).astype(np.float32)
+    f = matching.Features(np.zeros((50, 2), np.float32), d, *(np.zeros(50, np.float32),) * 3, (10, 10))
+    assert len(matching.ratio_test_matches(f, f, 0.8, "float32")) == 50
+    with pytest.raises(MatcherUnavailableError):
+        matching.ratio_test_matches(f, f, 0.8, "int8")
+
+
+# ---------------------------------------------------------------------------------------------
+# 7. One run at a time in an OUTPUT
+
+_HOLDER = """
+import json, sys
+from weakrect.preprocess import PreprocessConfig, preprocess
+
+def progress(event, **info):
+    if event == "unit":
+        print("working", flush=True)
+        sys.stdin.readline()  # hold the run here until the test closes stdin
+
+preprocess(sys.argv[1], sys.argv[2], PreprocessConfig.from_dict(json.loads(sys.argv[3])), progress=progress)
+"""
+
+
+def test_a_second_run_into_a_busy_output_is_refused(small_synthetic, tmp_path):
+    out = tmp_path / "ds"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _HOLDER, str(small_synthetic["dir"]), str(out), json.dumps(FAST)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "working"  # the first run is inside OUTPUT now
+        with pytest.raises(OutputBusyError, match=f"pid {holder.pid}"):
+            preprocess(small_synthetic["dir"], out, _fast())
+        r = CliRunner().invoke(main, ["preprocess", str(small_synthetic["dir"]), str(out), *FAST_ARGS])
+        assert r.exit_code == 2 and "in use by another weakrect run" in r.output and f"pid {holder.pid}" in r.output
+    finally:
+        holder.stdin.close()
+        holder.wait()
+    assert holder.returncode == 0
+    manifest = preprocess(small_synthetic["dir"], out, _fast())  # the lock went with the first run
+    assert manifest["num_pairs"] > 0
+
+
+def test_the_lock_is_released_when_a_run_fails(small_synthetic, tmp_path):
+    out = tmp_path / "ds"
+
+    def fail(event, **info):
+        if event == "unit":
+            raise RuntimeError("disk on fire")
+
+    with pytest.raises(RuntimeError):
+        preprocess(small_synthetic["dir"], out, _fast(), progress=fail)
+    lock = output.acquire_lock(out)  # nobody holds it any more
+    lock.release()
+    held = output.acquire_lock(out)
+    with pytest.raises(OutputBusyError, match=f"pid {os.getpid()}"):
+        output.acquire_lock(out)  # a lock that is really held is not taken twice, not even by its own process
+    held.release()
