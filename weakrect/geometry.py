@@ -254,3 +254,79 @@ def relative_pose(T_wi: np.ndarray, T_wj: np.ndarray) -> tuple[np.ndarray, np.nd
     is: a dataset's slightly non-orthonormal poses give what its own tools compute."""
     T = np.linalg.inv(np.asarray(T_wj, np.float64)) @ np.asarray(T_wi, np.float64)
     return T[:3, :3], T[:3, 3]
+
+
+def translation_given_rotation(
+    points0: np.ndarray,
+    points1: np.ndarray,
+    K: np.ndarray,
+    R: np.ndarray,
+    threshold_px: float,
+    seed: int = 0,
+    trials: int = 32,
+    t_init: np.ndarray | None = None,
+    max_points: int = 300,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Unit translation (3,) of a pair whose rotation R is known, and its inlier mask (N,).
+
+    With R fixed the epipolar constraint ``x1 . (t x R x0) = 0`` is linear in t: ``t . a = 0`` with
+    ``a = (R x0) x x1`` in normalised coordinates. Two-point MSAC hypotheses (``t = a_p x a_q``) on the
+    pixel Sampson error pick the inliers (scored on a seeded subset of ``max_points`` matches;
+    ``trials`` samples find an all-inlier pair with probability 1 - 1e-4 at 35 % outliers, and
+    ``t_init``, e.g. the pair's own two-view translation, is one more hypothesis: with little
+    parallax random pairs of constraints are noisy); then t is the
+    least-squares null vector of the inliers' constraints, each row weighted by its Sampson
+    normaliser (iterated). The sign puts most inliers in front of both cameras. None when fewer than
+    5 inliers support any t (a pure rotation included).
+    """
+    n = len(points0)
+    if n < 5:
+        return None
+    Kinv = np.linalg.inv(K)
+    x0 = _homogeneous(points0) @ Kinv.T
+    x1 = _homogeneous(points1) @ Kinv.T
+    rx0 = x0 @ np.asarray(R, np.float64).T
+    a = np.cross(rx0, x1)
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, n, size=(trials, 2))
+    hyps = np.cross(a[picks[:, 0]], a[picks[:, 1]])
+    norms = np.linalg.norm(hyps, axis=1)
+    hyps = hyps[norms > 1e-12] / norms[norms > 1e-12, None]
+    if t_init is not None and np.linalg.norm(t_init) > 0:
+        hyps = np.vstack([np.asarray(t_init, np.float64) / np.linalg.norm(t_init), hyps])
+    if not len(hyps):
+        return None
+    # MSAC cost of every hypothesis at once. With r = R Kinv x0 and q = Kinv x1: x1^T F x0 = t . a,
+    # F x0 = Kinv^T (t x r) and F^T x1 = -Kinv^T R^T (t x q), whose first two entries make the
+    # Sampson denominator.
+    score = np.arange(n) if n <= max_points else rng.choice(n, max_points, replace=False)
+    M = Kinv.T[:2]
+    MR = M @ np.asarray(R, np.float64).T
+    e = hyps @ a[score].T  # (H, S)
+    fx0 = np.einsum("ij,hnj->hni", M, np.cross(hyps[:, None, :], rx0[score][None]))
+    ftx1 = np.einsum("ij,hnj->hni", MR, np.cross(hyps[:, None, :], x1[score][None]))
+    g = np.square(fx0).sum(-1) + np.square(ftx1).sum(-1)
+    err = np.abs(e) / np.sqrt(np.maximum(g, 1e-300))
+    costs = np.square(np.minimum(err, threshold_px)).sum(axis=1)
+    t = hyps[int(np.argmin(costs))]
+    for _ in range(3):
+        err = sampson_error_px(points0, points1, K, R, t)
+        inliers = err <= threshold_px
+        if inliers.sum() < 5:
+            return None
+        F = _fundamental(K, R, t, Kinv)
+        _, _, _, g = _sampson_parts(F, _homogeneous(points0[inliers]), _homogeneous(points1[inliers]))
+        # x1^T F x0 in pixels equals t . a in normalised coordinates, so weighting each row by the
+        # Sampson normaliser 1 / sqrt(g) makes the fit minimise the pixel Sampson error
+        w = 1.0 / np.sqrt(np.maximum(g, 1e-300))
+        _, _, vt = np.linalg.svd(a[inliers] * w[:, None], full_matrices=False)
+        t = vt[-1]
+    err = sampson_error_px(points0, points1, K, R, t)
+    inliers = err <= threshold_px
+    if inliers.sum() < 5:
+        return None
+    # depth of each point in camera 0: d0 (R x0 x x1) = x1 x t
+    d0 = np.einsum("ij,ij->i", np.cross(x1[inliers], t), a[inliers])
+    if np.count_nonzero(d0 > 0) < np.count_nonzero(d0 < 0):
+        t = -t
+    return t, inliers

@@ -127,10 +127,14 @@ class PreprocessProgress:
         self._video: int | None = None
         self._features: int | None = None
         self._pairs: int | None = None
+        self._poses: int | None = None
+        self.display_total_pairs: int | None = None
         self._handlers: dict[str, Callable[[dict[str, Any]], None]] = {
             "video": self._on_video,
             "plan": self._on_plan,
             "features": self._on_features,
+            "poses": self._on_poses,
+            "graph": self._on_graph,
             "unit": self._on_unit,
             "done": self._on_done,
         }
@@ -153,6 +157,7 @@ class PreprocessProgress:
             self.display.remove(self._video)
             self._video = None
         pairs, self.reused_pairs = int(info.get("pairs", 0)), int(info.get("reused_pairs", 0))
+        self.display_total_pairs = pairs
         self.units, self.units_done = int(info.get("units", 0)), int(info.get("reused_units", 0))
         if self.units_done:
             log.info("resuming: %d of %d units already done", self.units_done, self.units)
@@ -169,6 +174,20 @@ class PreprocessProgress:
     def _on_features(self, info: dict[str, Any]) -> None:
         if self._features is not None:
             self.display.update(self._features, advance=int(info.get("frames", 0) or 0))
+
+    def _on_poses(self, info: dict[str, Any]) -> None:
+        # --rotations graph: two-view poses of every unit come first, then the warps (the pairs bar)
+        if self._poses is None:
+            total = self.display_total_pairs
+            self._poses = self.display.add_task("two-view poses", total=total)
+        self.display.update(self._poses, advance=int(info.get("candidate_pairs", 0) or 0))
+
+    def _on_graph(self, info: dict[str, Any]) -> None:
+        if not self.display.is_live:
+            self.display.message(
+                f"{info.get('sequence', '?')}: rotation averaging placed {info.get('frames', '?')} of "
+                f"{info.get('key_frames', '?')} key frames in {float(info.get('seconds', 0.0)):.2f} s"
+            )
 
     def _on_unit(self, info: dict[str, Any]) -> None:
         self.processed += int(info.get("candidate_pairs", 0) or 0)

@@ -104,3 +104,54 @@ def _to_relative_pose(pose, mask: np.ndarray) -> RelativePose | None:
     if not np.all(np.isfinite(R)) or not np.isfinite(norm) or norm == 0:
         return None
     return RelativePose(R=R, t=t / norm, inlier_mask=mask)
+
+
+def average_rotations(
+    num_frames: int,
+    edges: np.ndarray,
+    rotations: np.ndarray,
+    weights: np.ndarray | None = None,
+    sigma_deg: float = 5.0,
+    seed: int = 0,
+) -> np.ndarray:
+    """GLOMAP's robust rotation averaging (L1 initialisation, then IRLS with Geman-McClure weights
+    of scale ``sigma_deg``, COLMAP's default 5).
+
+    edges: (E, 2) int frame indices (i, j), i != j, of one connected graph over ``num_frames``
+    frames; rotations: (E, 3, 3) relative rotations ``R_ij`` (``X_j = R_ij @ X_i + t``); weights:
+    (E,) positive evidence (COLMAP's inlier-match-count reweighting). Returns (num_frames, 3, 3)
+    world-to-camera orientations ``R_i`` (``R_ij ~ R_j @ R_i.T``, gauge: arbitrary), NaN for a
+    frame the averaging left unregistered. Raises RuntimeError when pycolmap lacks the solver.
+    """
+    if not hasattr(pycolmap, "run_rotation_averaging"):
+        raise RuntimeError(f"pycolmap {pycolmap.__version__} has no run_rotation_averaging (needs pycolmap >= 4.2)")
+    pycolmap.logging.minloglevel = max(int(pycolmap.logging.minloglevel), 1)  # no INFO lines per run
+    reconstruction = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=2, height=2, params=[1.0, 1.0, 1.0])
+    camera.camera_id = 1
+    reconstruction.add_camera_with_trivial_rig(camera)
+    for i in range(num_frames):
+        reconstruction.add_image_with_trivial_frame(pycolmap.Image(name=str(i), camera_id=1, image_id=i + 1))
+    graph = pycolmap.PoseGraph()
+    zero = np.zeros(3)
+    uniform = weights is None
+    weights = np.ones(len(edges)) if uniform else np.asarray(weights)
+    for (i, j), R, w in zip(np.asarray(edges), rotations, weights):
+        if i > j:  # the graph keys an edge by (smaller id, larger id)
+            i, j, R = j, i, np.asarray(R).T
+        edge = pycolmap.PoseGraphEdge(pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(R, np.float64)), zero))
+        edge.num_matches = max(1, int(round(float(w))))
+        graph.add_edge(int(i) + 1, int(j) + 1, edge)
+    options = pycolmap.RotationEstimatorOptions()
+    options.random_seed = int(seed)
+    options.irls_loss_parameter_sigma = float(sigma_deg)
+    if not uniform:
+        options.reweighting = pycolmap.RotationAveragingReweighting.INLIER_MATCH_COUNT
+    out = np.full((num_frames, 3, 3), np.nan)
+    if not pycolmap.run_rotation_averaging(options, graph, reconstruction, []):
+        return out
+    for i in range(num_frames):
+        frame = reconstruction.frame(reconstruction.image(i + 1).frame_id)
+        if frame.has_pose():
+            out[i] = np.asarray(frame.rig_from_world.rotation.matrix(), dtype=np.float64)
+    return out

@@ -6,8 +6,11 @@ The run, stage by stage:
 2. subsample key frames and cut each sequence into work units of candidate pairs (``sampling``);
 3. claim OUTPUT (``output``): a finished shard made by the same configuration is reused;
 4. SIFT once per key frame in feature tasks ahead of the units (``features``);
-5. per unit, in a worker (``worker``): matching (``matching``), pose (``pose``), validity filter
-   (``filters``), rectification, crop and resize (``rectify``), one shard written atomically;
+5. per unit, in a worker (``worker``, one pair at a time through ``pair``): matching
+   (``matching``), pose (``pose``), validity filter (``filters``), rectification, crop and resize
+   (``rectify``), one shard written atomically. With ``--rotations graph`` step 5 is
+   split: each unit's two-view results are cached first, each sequence's pair graph is averaged
+   (``graph``), then each unit is warped with the graph's rotations into its shard;
 6. the manifest, written last (``report``).
 """
 
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -27,10 +31,11 @@ from .._version import __version__
 from ..config import fingerprint, to_dict
 from ..dataset import shards
 from ..dataset.manifest import write_manifest
+from ..errors import WeakrectError
 from ..io import video
 from ..io.frames import check_frame_size, image_size_from_header
 from ..io.sequences import Sequence, discover_sequences
-from . import output
+from . import graph, output
 from .backends import run_tasks
 from .config import PreprocessConfig
 from .features import feature_path
@@ -57,6 +62,7 @@ class SequencePlan:
     num_frames: int
     image_size: tuple[int, int] | None
     skipped: str | None = None
+    graph: dict[str, Any] | None = None  # --rotations graph: what the averaging placed (manifest)
 
 
 @dataclass
@@ -68,10 +74,15 @@ class SequenceWork:
     feature_cache: str
     units: list[Unit]
     feature_keys: list[int]
+    # --rotations graph: every unit of the sequence (the averaging needs its whole graph), those
+    # whose two-view results are not cached yet, and where they are cached
+    all_units: list[Unit] | None = None
+    pose_units: list[Unit] | None = None
+    pose_cache: str | None = None
 
     @property
     def num_tasks(self) -> int:
-        return len(self.units) + -(-len(self.feature_keys) // FEATURE_CHUNK)
+        return len(self.units) + len(self.pose_units or []) + -(-len(self.feature_keys) // FEATURE_CHUNK)
 
 
 def plan_sequences(seqs: list[Sequence], every: int) -> list[SequencePlan]:
@@ -95,22 +106,33 @@ def plan_sequences(seqs: list[Sequence], every: int) -> list[SequencePlan]:
 
 
 def _cache_video(plan: SequencePlan, every: int, out: Path, progress: Callable[..., None]) -> None:
-    """Decode a video's key frames once into the lossless cache (streamed; resumable)."""
-    cache = output.cache_dir(out, "frames", plan.sequence.name)
-    names, count = video.cache_key_frames(
-        plan.sequence.path,
-        every,
-        plan.image_size,
-        cache,
-        lambda n: progress("video", sequence=plan.sequence.name, frames=n),
-    )
+    """Decode a video's key frames once into the lossless cache (streamed; resumable), and count all
+    its frames. A video whose every candidate pair already has a finished shard of this run is not
+    decoded again: its key frames and frame count come from its record (tied to the video's
+    fingerprint, kept in OUTPUT across runs)."""
+    name = plan.sequence.name
+    cache = output.cache_dir(out, "frames", name)
+    record = output.video_record_path(out, name)
+    known = video.read_key_frame_record(record, plan.sequence.path, every)
+    if known is not None and output.sequence_finished(out, name, len(known[0])):
+        names, count = known  # every unit is reused: no key frame is read, so none is decoded
+    else:
+        names, count = video.cache_key_frames(
+            plan.sequence.path,
+            every,
+            plan.image_size,
+            cache,
+            lambda n: progress("video", sequence=name, frames=n),
+            record,
+        )
     plan.key_names = names
     plan.key_paths = [video.cached_frame_path(cache, n) for n in names]
     plan.num_frames = count
 
 
 def _identity(plans: list[SequencePlan], config: PreprocessConfig) -> dict[str, Any]:
-    """What decides a dataset's content: the configuration, the input sequences and the format."""
+    """What decides a dataset's content: the configuration, the input sequences and the format. A
+    video is known by its content too (size, modification time, hash of its ends), not its path alone."""
     return {
         "format_version": shards.VERSION,
         "weakrect_version": __version__,
@@ -123,6 +145,7 @@ def _identity(plans: list[SequencePlan], config: PreprocessConfig) -> dict[str, 
                 "frames": p.sequence.frames if p.sequence.kind == "frames" else None,
                 "K": p.sequence.K.tolist(),
                 "distortion": None if p.sequence.distortion is None else np.asarray(p.sequence.distortion).tolist(),
+                **({"video": video.video_fingerprint(p.sequence.path)} if p.sequence.kind == "video" else {}),
             }
             for p in plans
         ],
@@ -152,6 +175,7 @@ def _plan_work(out: Path, plans: list[SequencePlan], config: PreprocessConfig, f
     sequence's shards. A sequence too short to pair is marked skipped."""
     reused, work = [], []
     seq_units: dict[str, list[str]] = {}
+    use_graph = config.pose.rotations == "graph"
     for plan in plans:
         name = plan.sequence.name
         seq_units[name] = []
@@ -173,16 +197,50 @@ def _plan_work(out: Path, plans: list[SequencePlan], config: PreprocessConfig, f
                 pending.append(unit)
         if pending:
             cache = str(output.cache_dir(out, "features", name))
+            w = SequenceWork(plan, cache, pending, [])
+            posing = pending
+            if use_graph:
+                # the averaging needs the two-view results of every unit, finished ones included
+                w.pose_cache = str(output.cache_dir(out, "poses", name))
+                w.all_units = units
+                w.pose_units = posing = [
+                    u for u in units if graph.load_summary(graph.pose_cache_path(w.pose_cache, u.index), fp) is None
+                ]
             # SIFT once per key frame, in chunks ahead of the sequence's units (resumed runs keep the cache)
-            needed = sorted({k for u in pending for k in u.keys if not feature_path(cache, k).is_file()})
-            work.append(SequenceWork(plan, cache, pending, needed))
+            w.feature_keys = sorted({k for u in posing for k in u.keys if not feature_path(cache, k).is_file()})
+            work.append(w)
     return reused, work, seq_units
+
+
+def _unit_task(
+    out: Path, w: SequenceWork, unit: Unit, config: PreprocessConfig, fp: str, matcher: str, phase: str, rotations=None
+) -> UnitTask:
+    plan = w.plan
+    rel = output.shard_rel(plan.sequence.name, unit)
+    return UnitTask(
+        unit,
+        {k: plan.key_names[k] for k in unit.keys},
+        {k: str(plan.key_paths[k]) for k in unit.keys},
+        plan.image_size or (0, 0),
+        plan.sequence.K,
+        plan.sequence.distortion,
+        config,
+        str(out / rel),
+        rel,
+        fp,
+        w.feature_cache,
+        matcher,
+        phase,
+        None if w.pose_cache is None else str(graph.pose_cache_path(w.pose_cache, unit.index)),
+        rotations,
+    )
 
 
 def _task_stream(
     out: Path, work: list[SequenceWork], config: PreprocessConfig, fp: str, matcher: str
 ) -> Iterator[FeatureTask | UnitTask]:
-    """Each sequence's feature tasks, then its unit tasks, made one at a time as the backend asks."""
+    """Each sequence's feature tasks, then its unit tasks (pairwise) or its units' two-view tasks
+    (graph runs), made one at a time as the backend asks."""
     for w in work:
         plan = w.plan
         name, size = plan.sequence.name, plan.image_size or (0, 0)
@@ -191,31 +249,58 @@ def _task_stream(
             yield FeatureTask(
                 name, keys, [str(plan.key_paths[k]) for k in keys], size, config.matching, w.feature_cache, matcher
             )
-        for unit in w.units:
-            rel = output.shard_rel(name, unit)
-            yield UnitTask(
-                unit,
-                {k: plan.key_names[k] for k in unit.keys},
-                {k: str(plan.key_paths[k]) for k in unit.keys},
-                size,
-                plan.sequence.K,
-                plan.sequence.distortion,
-                config,
-                str(out / rel),
-                rel,
-                fp,
-                w.feature_cache,
-                matcher,
-            )
+        if w.pose_units is None:
+            for unit in w.units:
+                yield _unit_task(out, w, unit, config, fp, matcher, "all")
+        else:
+            for unit in w.pose_units:
+                yield _unit_task(out, w, unit, config, fp, matcher, "poses")
+
+
+def _average(w: SequenceWork, config: PreprocessConfig, fp: str) -> dict[str, Any]:
+    """Average a sequence's pair graph; returns each pending unit's pair rotations (None: unplaced)."""
+    t0 = time.perf_counter()
+    summaries = []
+    for unit in w.all_units:
+        summary = graph.load_summary(graph.pose_cache_path(w.pose_cache, unit.index), fp)
+        if summary is None:  # written by this run a moment ago: only a damaged disk gets here
+            raise WeakrectError(f"the two-view cache of {w.plan.sequence.name!r} unit {unit.index} is unreadable")
+        summaries.append(summary)
+    averaged = graph.average_sequence(len(w.plan.key_names), summaries, config)
+    trusted = {
+        (int(i), int(j))
+        for summary in summaries
+        for (i, j), reason in zip(summary["pairs"], summary["reason"])
+        if reason in graph.TRUSTED
+    }
+    rotations = {
+        unit.index: {(i, j): graph.pair_rotation(averaged, i, j, (i, j) in trusted) for i, j in unit.pairs}
+        for unit in w.units
+    }
+    w.plan.graph = {**averaged["stats"], "key_frames": len(w.plan.key_names), "seconds": time.perf_counter() - t0}
+    return rotations
 
 
 def _choose_matcher(config: PreprocessConfig, pending_pairs: int) -> str:
+    """The ratio-test engine of the whole run, decided here once, before any task runs; the manifest
+    records it and every worker uses exactly it (a worker that cannot run it fails, never falls back).
+
+    An explicit ``int8`` that this machine cannot run is a MatcherUnavailableError; ``auto`` takes int8
+    only for runs long enough to repay loading torch and only where the engine works, else float32.
+    """
+    from .matching import int8_engine, require_int8_engine
+
     execution = config.execution
+    if execution.matcher == "int8":
+        require_int8_engine()
+        return "int8"
     if execution.matcher != "auto":
         return execution.matcher
     jobs = execution.jobs
     workers = (os.cpu_count() or 1) if jobs == -1 else (1 if execution.backend == "dask" else jobs)
-    return "int8" if pending_pairs >= INT8_MIN_PAIRS_PER_WORKER * workers else "float32"
+    if pending_pairs >= INT8_MIN_PAIRS_PER_WORKER * workers and int8_engine() is not None:
+        return "int8"
+    return "float32"
 
 
 def preprocess(
@@ -233,7 +318,8 @@ def preprocess(
 
     ``execution`` overrides settings of ``config.execution`` (``jobs=2``, ``backend="dask"``, ...);
     ``preset`` is only recorded. ``progress(event, **info)`` is called with events ``plan``,
-    ``video``, ``features``, ``unit`` and ``done``. Raises InputError/ConfigError for bad input
+    ``video``, ``features``, ``poses`` (a unit's two-view results, graph runs), ``graph`` (a
+    sequence averaged), ``unit`` (a shard written) and ``done``. Raises InputError/ConfigError for bad input
     before anything is written.
     """
     config = config or PreprocessConfig()
@@ -245,7 +331,7 @@ def preprocess(
     out = Path(output_path)
     plans = plan_sequences(discover_sequences(input_path, intrinsics, distortion), config.sampling.every)
     fp = fingerprint(_identity(plans, config))
-    output.prepare_output(out, fp, overwrite, __version__)
+    _run_lock = output.prepare_output(out, fp, overwrite, __version__)  # OUTPUT's lock, held until we return
     for plan in plans:
         if plan.sequence.kind == "video":
             _cache_video(plan, config.sampling.every, out, progress)
@@ -267,20 +353,35 @@ def preprocess(
 
     results = list(reused)
     execution_cfg = config.execution
-    tasks = _task_stream(out, work, config, fp, matcher)
-    for result in run_tasks(
-        tasks, sum(in_flight.values()), execution_cfg.jobs, execution_cfg.backend, execution_cfg.scheduler
-    ):
-        if result["kind"] == "features":
-            progress("features", **result)
-        else:
+
+    def run(tasks, count: int):
+        yield from run_tasks(tasks, count, execution_cfg.jobs, execution_cfg.backend, execution_cfg.scheduler)
+
+    def done(result: dict[str, Any]) -> None:
+        if result["kind"] == "unit":
             for frame in result["corrupt_frames"]:
                 log.warning("corrupt or unreadable frame skipped: %s/%s", result["sequence"], frame)
             results.append(result)
-            progress("unit", **result)
+        progress(result["kind"], **result)
         in_flight[result["sequence"]] -= 1
         if not in_flight[result["sequence"]]:  # a finished sequence's caches are not needed again
             output.drop_caches(out, result["sequence"])
+
+    first = _task_stream(out, work, config, fp, matcher)
+    if config.pose.rotations == "pairwise":
+        for result in run(first, sum(in_flight.values())):
+            done(result)
+    else:
+        # two-view results of every unit, then each sequence's averaging, then the warps
+        for result in run(first, sum(w.num_tasks - len(w.units) for w in work)):
+            done(result)
+        warps = []
+        for w in work:
+            rotations = _average(w, config, fp)
+            progress("graph", sequence=w.plan.sequence.name, **w.plan.graph)
+            warps += [_unit_task(out, w, u, config, fp, matcher, "warp", rotations[u.index]) for u in w.units]
+        for result in run(iter(warps), len(warps)):
+            done(result)
 
     options = {
         "intrinsics": None if intrinsics is None else np.asarray(intrinsics).tolist(),

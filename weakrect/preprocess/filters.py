@@ -17,6 +17,8 @@ DEGENERATE = "degenerate"
 LOW_PARALLAX = "low_parallax"
 CROP_TOO_SMALL = "crop_too_small"
 ASPECT_DISTORTED = "aspect_distorted"
+# --rotations graph: the pair's own matches contradict the rotation the sequence graph gives it
+GRAPH_INCONSISTENT = "graph_inconsistent"
 REASONS = (
     CORRUPT_FRAME,
     TOO_FEW_MATCHES,
@@ -24,6 +26,7 @@ REASONS = (
     TOO_FEW_INLIERS,
     LOW_INLIER_RATIO,
     DEGENERATE,
+    GRAPH_INCONSISTENT,
     LOW_PARALLAX,
     CROP_TOO_SMALL,
     ASPECT_DISTORTED,
@@ -44,6 +47,11 @@ class FilterConfig:
         1.0, "Reject pairs whose rotation an equally supported planar rival contradicts by more than this, deg."
     )
     rival_cost_ratio: float = setting(2.0, "A planar rival pose within this factor of the pose's MSAC cost counts.")
+    min_graph_support: float = setting(
+        0.8,
+        "--rotations graph: reject pairs whose matches support the graph rotation with fewer than this "
+        "fraction of the inliers of their own pose.",
+    )
     min_crop_fraction: float = setting(0.5, "Reject pairs whose overlap crop keeps less of the frame area.")
     max_aspect_distortion: float = setting(
         0.25,
@@ -57,6 +65,7 @@ class FilterConfig:
         check(self, "min_inlier_ratio", 0 <= self.min_inlier_ratio <= 1, "must be in [0, 1]")
         check(self, "max_ambiguity_deg", self.max_ambiguity_deg >= 0, "must be >= 0")
         check(self, "rival_cost_ratio", self.rival_cost_ratio >= 1, "must be >= 1")
+        check(self, "min_graph_support", 0 <= self.min_graph_support <= 1, "must be in [0, 1]")
         check(self, "min_parallax_px", self.min_parallax_px >= 0, "must be >= 0")
         check(self, "min_crop_fraction", 0 < self.min_crop_fraction <= 1, "must be in (0, 1]")
         check(self, "max_aspect_distortion", self.max_aspect_distortion >= 0, "must be >= 0")

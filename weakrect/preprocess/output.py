@@ -1,57 +1,188 @@
-"""The OUTPUT folder's policy: what may be reused, what is refused, where shards and caches go."""
+"""The OUTPUT folder's policy: what may be reused, what is refused, where shards and caches go, and the
+lock that keeps a second run out of a folder a run is working in.
+
+Layout besides the dataset itself (``manifest.json``, ``shards/``)::
+
+    OUT/.weakrect-run.json            the fingerprint of the run that owns the folder
+    OUT/.weakrect/run.lock            flock()ed by the run working in OUT; says which run that is
+    OUT/.weakrect/videos/<seq>.json   per video: its fingerprint, key frames and frame count (kept)
+    OUT/.work/features/<seq>/         SIFT cache of a run in progress (dropped when done)
+    OUT/.work/frames/<seq>/           decoded video key frames of a run in progress (dropped when done)
+"""
 
 from __future__ import annotations
 
+import datetime
+import fcntl
+import gc
 import json
+import logging
+import os
 import shutil
+import socket
+import sys
 from pathlib import Path
 
 from ..dataset import shards
 from ..dataset.manifest import MANIFEST
-from ..errors import ConfigError, InputError
+from ..errors import ConfigError, InputError, OutputBusyError
 from ..io import atomic
 from ..io.frames import safe_name
 from .sampling import Unit
 
+log = logging.getLogger("weakrect")
+
 RUN_FILE = ".weakrect-run.json"  # the fingerprint of the run that owns the folder
 WORK_DIR = ".work"  # caches of a run in progress (features, video key frames)
+STATE_DIR = ".weakrect"  # kept across runs: the run lock and the per-video records
+LOCK_FILE = "run.lock"
+CACHE_KINDS = ("features", "frames")
 
 
-def prepare_output(out: Path, fp: str, overwrite: bool, version: str) -> None:
-    """Claim OUTPUT for the run with fingerprint ``fp``: refuse another configuration's dataset unless
+class RunLock:
+    """An exclusive ``flock`` on ``OUT/.weakrect/run.lock``, held by one run for as long as it works in
+    OUT: until :meth:`release`, or until the object is garbage collected (the run's function returns),
+    or the process ends (the kernel drops the lock of a killed process, so a crash never leaves OUT
+    locked)."""
+
+    def __init__(self, path: Path, fd: int) -> None:
+        self.path, self._fd = path, fd
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            os.close(fd)  # closing the only descriptor of the open file releases the flock
+
+    def __del__(self) -> None:
+        self.release()
+
+
+def _holder(path: Path) -> str:
+    """Who holds a run lock, as its lock file says."""
+    try:
+        info = json.loads(path.read_text())
+        return f"pid {info['pid']} on {info['host']}, started {info['started']}: {info['command']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "a run that has not said who it is yet"
+
+
+def acquire_lock(out: Path) -> RunLock:
+    """Take OUT's run lock without waiting; OutputBusyError naming the other run when it is held."""
+    path = out / STATE_DIR / LOCK_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for attempt in range(2):
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            os.close(fd)
+            # a run of this same process that ended in an exception may still be waiting for the garbage
+            # collector to drop its lock: collect once and try again
+            if attempt == 0 and f"pid {os.getpid()} on {socket.gethostname()}," in _holder(path):
+                gc.collect()
+                continue
+            raise OutputBusyError(
+                f"output {out} is in use by another weakrect run ({_holder(path)}); wait for it to finish, "
+                f"or choose another OUTPUT"
+            ) from None
+        except OSError as exc:  # a filesystem without flock (some network mounts): run, unguarded
+            log.warning("cannot lock %s (%s): a second run into %s at once would not be stopped", path, exc, out)
+            break
+    info = {
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "started": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "command": " ".join(sys.argv),
+    }
+    data = (json.dumps(info) + "\n").encode()
+    os.ftruncate(fd, 0)  # written in place: the lock lives on this very file, it is never renamed over
+    os.pwrite(fd, data, 0)
+    return RunLock(path, fd)
+
+
+def prepare_output(out: Path, fp: str, overwrite: bool, version: str) -> RunLock:
+    """Claim OUTPUT for the run with fingerprint ``fp`` and return its lock, held until the run ends
+    (OutputBusyError while another run holds it): refuse another configuration's dataset unless
     ``overwrite`` (then clear it), refuse a foreign non-empty folder, and drop partial files."""
     run_file = out / RUN_FILE
     if out.exists() and not out.is_dir():
         raise InputError(f"output {out} exists and is not a folder")
     ours = [out / RUN_FILE, out / MANIFEST, out / shards.SHARD_DIR, out / WORK_DIR]
-    if out.is_dir() and any(out.iterdir()):
-        if not run_file.is_file() and not (out / MANIFEST).is_file():
-            raise InputError(
-                f"output {out} is a non-empty folder that is not a weakrect dataset; choose an empty or new folder"
-            )
+    entries = list(out.iterdir()) if out.is_dir() else []
+    if (
+        entries
+        and not run_file.is_file()
+        and not (out / MANIFEST).is_file()
+        and entries != [out / STATE_DIR]  # only a lock: a run stopped before it claimed the folder
+    ):
+        raise InputError(
+            f"output {out} is a non-empty folder that is not a weakrect dataset; choose an empty or new folder"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    lock = acquire_lock(out)
+    try:
         previous = json.loads(run_file.read_text()).get("fingerprint") if run_file.is_file() else None
+        if previous != fp and (run_file.is_file() or (out / MANIFEST).is_file()) and not overwrite:
+            raise ConfigError(
+                f"output {out} holds a dataset made with a different configuration or input (or by another "
+                f"weakrect version); pass --overwrite to replace it, or choose another OUTPUT"
+            )
         if previous != fp:
-            if not overwrite:
-                raise ConfigError(
-                    f"output {out} holds a dataset made with a different configuration or input (or by another "
-                    f"weakrect version); pass --overwrite to replace it, or choose another OUTPUT"
-                )
-            for path in ours:
+            for path in [*ours, out / STATE_DIR / "videos"]:
                 if path.is_dir():
                     shutil.rmtree(path)
                 elif path.exists():
                     path.unlink()
-    out.mkdir(parents=True, exist_ok=True)
-    shard_dir = out / shards.SHARD_DIR
-    for partial in shard_dir.glob("*" + shards.PARTIAL_SUFFIX) if shard_dir.is_dir() else []:
-        partial.unlink()
-    if not run_file.is_file():
-        atomic.write_json(run_file, {"fingerprint": fp, "weakrect": version})
+        shard_dir = out / shards.SHARD_DIR
+        for partial in shard_dir.glob("*" + shards.PARTIAL_SUFFIX) if shard_dir.is_dir() else []:
+            partial.unlink()
+        if not run_file.is_file():
+            atomic.write_json(run_file, {"fingerprint": fp, "weakrect": version})
+    except BaseException:
+        lock.release()
+        raise
+    return lock
+
+
+def _shard_stem(sequence: str) -> str:
+    return f"{shards.SHARD_DIR}/{safe_name(sequence)}"
 
 
 def shard_rel(sequence: str, unit: Unit) -> str:
     """A unit's shard, relative to OUTPUT."""
-    return f"{shards.SHARD_DIR}/{safe_name(sequence)}.u{unit.index:05d}.h5"
+    return f"{_shard_stem(sequence)}.u{unit.index:05d}.h5"
+
+
+def sequence_finished(out: Path, sequence: str, num_keys: int) -> bool:
+    """Whether every candidate pair of a sequence with ``num_keys`` key frames is in a finished shard of
+    the run that owns OUTPUT (its fingerprint in the run file): every anchor key frame that has a
+    partner is covered by a shard's anchors. Reads only the shards' unit attributes."""
+    try:
+        fp = json.loads((out / RUN_FILE).read_text())["fingerprint"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    covered: set[int] = set()
+    for path in out.glob(f"{_shard_stem(sequence)}.u*.h5"):
+        try:
+            attrs = shards.read_unit_attrs(path)
+        except Exception:  # an unreadable shard is redone, never trusted
+            return False
+        if attrs.get("fingerprint") != fp or attrs.get("sequence") != sequence:
+            return False
+        start, stop = attrs["anchors"]
+        covered.update(range(start, stop))
+    return covered.issuperset(range(num_keys - 1))
+
+
+def video_record_path(out: Path, sequence: str) -> Path:
+    """``OUTPUT/.weakrect/videos/<sequence>.json``: a video's key frames and frame count, kept across runs
+    (see :func:`weakrect.io.video.read_key_frame_record`)."""
+    return out / STATE_DIR / "videos" / f"{safe_name(sequence)}.json"
 
 
 def cache_dir(out: Path, kind: str, sequence: str | None = None) -> Path:
@@ -61,9 +192,10 @@ def cache_dir(out: Path, kind: str, sequence: str | None = None) -> Path:
 
 
 def drop_caches(out: Path, sequence: str | None = None) -> None:
-    """Delete a finished sequence's caches, or (``sequence`` None) every cache of a finished run."""
+    """Delete a finished sequence's caches, or (``sequence`` None) every cache of a finished run. The run
+    lock and the video records (``OUTPUT/.weakrect``) are kept."""
     if sequence is None:
         shutil.rmtree(out / WORK_DIR, ignore_errors=True)
         return
-    for kind in ("features", "frames"):
+    for kind in CACHE_KINDS:
         shutil.rmtree(cache_dir(out, kind, sequence), ignore_errors=True)

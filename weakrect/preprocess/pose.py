@@ -19,6 +19,19 @@ class PoseConfig:
 
     SECTION: ClassVar[str] = "pose"
 
+    rotations: str = setting(
+        "pairwise",
+        "Each pair's rotation from its own two-view estimate (pairwise) or from the sequence's robustly "
+        "averaged orientations (graph: planar-ambiguous pairs recovered where trusted pairs join their "
+        "frames; see docs/preprocess.md for where each measures better).",
+        choices=("pairwise", "graph"),
+    )
+    # COLMAP's 5 deg suits wide-baseline SfM; the two-view rotations here are good to a few
+    # hundredths of a degree and their planar rivals 0.5-4 deg off, which 5 deg would average in
+    graph_sigma_deg: float = setting(
+        0.5, "--rotations graph: scale of the robust (Geman-McClure) weights of the averaging, deg."
+    )
+
     max_error_px: float = setting(1.0, "RANSAC inlier threshold on the Sampson error, px.")
     # pycolmap's default of 1000 minimum trials costs time without gaining accuracy here; 50 let a
     # planar rival through on one of four synthetic seeds (0.7 deg off)
@@ -35,6 +48,7 @@ class PoseConfig:
 
     def validate(self) -> None:
         check(self, "max_error_px", self.max_error_px > 0, "must be > 0")
+        check(self, "graph_sigma_deg", self.graph_sigma_deg > 0, "must be > 0")
         check(
             self,
             "min_num_trials",

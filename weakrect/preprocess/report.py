@@ -65,6 +65,7 @@ def build_manifest(
             "rejected": {reason: int(rejected.get(reason, 0)) for reason in filters.REASONS},
             "corrupt_frames": sorted(corrupt, key=natural_key),
             "skipped": plan.skipped,
+            "graph": getattr(plan, "graph", None),
         }
         sequences.append(entry)
         for key in ("frames", "key_frames", "candidate_pairs", "kept_pairs"):

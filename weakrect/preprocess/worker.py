@@ -13,13 +13,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .. import geometry
 from ..dataset import shards
 from ..io.frames import check_frame_size, read_frame
-from . import features, filters, matching, rectify
+from . import features, filters, graph, matching, pair
 from .config import PreprocessConfig
 from .matching import MatchingConfig
-from .pose import estimate_pose
 from .sampling import Unit
 
 
@@ -39,6 +37,9 @@ class UnitTask:
     fingerprint: str
     feature_cache: str | None = None  # folder shared by the units of a sequence (SIFT once per key frame)
     matcher: str = "float32"  # ratio-test engine (exact either way: not part of the configuration)
+    phase: str = "all"  # "all" (pairwise), or a graph run's "poses" then "warp" (see run_unit)
+    pose_cache: str | None = None  # the unit's cached two-view results (graph runs)
+    graph_rotations: dict[tuple[int, int], np.ndarray | None] | None = None  # phase "warp": R_ij per pair
 
 
 @dataclass
@@ -149,21 +150,63 @@ class _Frames:
 
 
 def run_unit(task: UnitTask) -> dict[str, Any]:
-    """Process one unit and write its shard; returns the unit's statistics (JSON-ready)."""
+    """Process one unit; returns its statistics (JSON-ready).
+
+    Phase ``all`` (``--rotations pairwise``): each pair through matching, pose, filter and warp
+    into the unit's shard. Phase ``poses`` (graph runs, first): each pair's two-view result into the
+    unit's pose cache, nothing stored yet. Phase ``warp`` (graph runs, after the sequence's
+    averaging): each pair from its cached matches with the graph rotation into the shard.
+    """
     cv2.setNumThreads(1)  # parallelism comes from joblib, one task per worker
     timings = Counter()
     unit = task.unit
     frames = _Frames(task, timings)
-    for key in unit.keys:
-        frames.feature(key)
+    if task.phase == "warp":
+        views, corrupt = graph.load_views(task.pose_cache)
+        frames.corrupt.update(corrupt)
+    else:
+        for key in unit.keys:
+            frames.feature(key)
+        views = {(i, j): _two_view(task, i, j, frames, timings) for i, j in unit.pairs}
+    if task.phase == "poses":
+        t0 = time.perf_counter()
+        graph.save_views(task.pose_cache, unit.pairs, list(views.values()), task.fingerprint, sorted(frames.corrupt))
+        timings["write"] += time.perf_counter() - t0
+        return {
+            "kind": "poses",
+            "sequence": unit.sequence,
+            "unit": unit.index,
+            "candidate_pairs": unit.num_pairs,
+            "corrupt_frames": sorted(frames.corrupt),
+            "timings": dict(timings),
+        }
+
     records: list[shards.PairRecord] = []
     rejected = Counter()
     by_gap: dict[int, Counter] = {}  # key-frame gap j - i -> candidates, kept and each rejection
     for i, j in unit.pairs:
-        if frames.feature(i) is None or frames.feature(j) is None:
-            record, reason = None, filters.CORRUPT_FRAME
+        view = views[(i, j)]
+        if task.phase == "warp":
+            t0 = time.perf_counter()
+            R_graph = task.graph_rotations.get((i, j)) if task.graph_rotations else None
+            seed = _pair_seed(unit.sequence, task.key_names[i], task.key_names[j])
+            pose, reason = pair.graph_pose(view, R_graph, task.K, task.config, seed)
+            timings["pose"] += time.perf_counter() - t0
         else:
-            record, reason = _process_pair(task, i, j, frames, timings)
+            pose, reason = pair.pairwise_pose(view), view.reason
+        record = None
+        if pose is not None:
+            record, reason = pair.warp(
+                view,
+                pose,
+                lambda i=i, j=j: (frames.image(i), frames.image(j)),
+                task.K,
+                task.distortion,
+                task.image_size,
+                task.config,
+                (unit.sequence, task.key_names[i], task.key_names[j]),
+                timings,
+            )
         gap = by_gap.setdefault(j - i, Counter())
         gap["candidates"] += 1
         if record is None:
@@ -190,88 +233,10 @@ def run_unit(task: UnitTask) -> dict[str, Any]:
     return {**stats, "kind": "unit", "shard": task.shard_rel, "timings": dict(timings), "reused": False}
 
 
-def _process_pair(
-    task: UnitTask, i: int, j: int, frames: _Frames, timings
-) -> tuple[shards.PairRecord | None, str | None]:
-    cfg = task.config
+def _two_view(task: UnitTask, i: int, j: int, frames: _Frames, timings: Counter) -> pair.TwoView:
     f0, f1 = frames.feature(i), frames.feature(j)
-    t0 = time.perf_counter()
-    m = matching.ratio_test_matches(f0, f1, cfg.matching.ratio, task.matcher)
-    t1 = time.perf_counter()
-    timings["match"] += t1 - t0
-    if cfg.matching.gms:
-        m = matching.gms_filter(f0, f1, m, cfg.matching)
-    timings["gms"] += time.perf_counter() - t1
-    if len(m) < cfg.filter.min_matches:
-        return None, filters.TOO_FEW_MATCHES
-
-    t0 = time.perf_counter()
-    K, dist = task.K, task.distortion
-    p0 = rectify.undistort_points(f0.points[m[:, 0]], K, dist)
-    p1 = rectify.undistort_points(f1.points[m[:, 1]], K, dist)
-    name0, name1 = task.key_names[i], task.key_names[j]
-    pose = estimate_pose(p0, p1, K, task.image_size, cfg.pose, seed=_pair_seed(task.unit.sequence, name0, name1))
-    if pose is None:
-        timings["pose"] += time.perf_counter() - t0
-        return None, filters.ESTIMATION_FAILED
-    inl = pose.inlier_mask
-    parallax = (
-        float(np.median(geometry.rotation_removed_parallax_px(p0[inl], p1[inl], K, pose.R))) if inl.any() else 0.0
-    )
-    ambiguity = geometry.planar_ambiguity_deg(
-        p0[inl], p1[inl], K, pose.R, pose.t, cfg.pose.max_error_px, cfg.filter.rival_cost_ratio
-    )
-    timings["pose"] += time.perf_counter() - t0
-    reason = filters.pose_rejection(len(m), pose.num_inliers, ambiguity, parallax, cfg.filter)
-    if reason:
-        return None, reason
-
-    t0 = time.perf_counter()
-    R0, R1 = geometry.rectifying_rotations(pose.R)
-    plan = rectify.plan_crop(K, dist, R0, R1, task.image_size, cfg.rectify)
-    reason = (
-        filters.crop_rejection(plan.crop_fraction, plan.aspect_distortion, cfg.filter)
-        if plan.rect
-        else filters.CROP_TOO_SMALL
-    )
-    if reason:
-        timings["warp"] += time.perf_counter() - t0
-        return None, reason
-    if not cfg.rectify.rectify:
-        # the "Original" baseline: the pairs the rectified run keeps (the crop filter above is the
-        # rectified one), stored unrotated, cropped and resized as the rectified frames are
-        R0 = R1 = np.eye(3)
-        plan = rectify.plan_crop(K, dist, R0, R1, task.image_size, cfg.rectify)
-    image0, image1 = frames.image(i), frames.image(j)
-    if image0 is None or image1 is None:  # decoded for SIFT earlier, unreadable now
-        timings["warp"] += time.perf_counter() - t0
-        return None, filters.CORRUPT_FRAME
-    out = rectify.rectify_pair(image0, image1, K, dist, R0, R1, plan, cfg.rectify)
-    timings["warp"] += time.perf_counter() - t0
-    record = shards.PairRecord(
-        image0=out.image0,
-        image1=out.image1,
-        K=out.K,
-        R=pose.R,
-        t=pose.t,
-        R0=R0,
-        R1=R1,
-        sequence=task.unit.sequence,
-        frame0=name0,
-        frame1=name1,
-        num_inliers=pose.num_inliers,
-        H0=out.H0,
-        H1=out.H1,
-        K_source=K,
-        attrs={
-            "num_matches": int(len(m)),
-            "inlier_ratio": float(pose.num_inliers / len(m)),
-            "parallax_px": parallax,
-            "ambiguity_deg": ambiguity,
-            "rotation_deg": geometry.rotation_angle_deg(pose.R),
-            "crop": np.asarray(out.crop, dtype=np.int64),
-            "crop_fraction": float(out.crop_fraction),
-            "aspect_distortion": float(out.aspect_distortion),
-        },
-    )
-    return record, None
+    if f0 is None or f1 is None:
+        empty = np.zeros((0, 2))
+        return pair.TwoView(0, empty, empty, reason=filters.CORRUPT_FRAME)
+    seed = _pair_seed(task.unit.sequence, task.key_names[i], task.key_names[j])
+    return pair.two_view(f0, f1, task.K, task.distortion, task.image_size, task.config, seed, task.matcher, timings)

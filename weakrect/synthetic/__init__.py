@@ -70,13 +70,14 @@ from .scene import (
     Scene,
     make_scene,
 )
-from .trajectory import default_intrinsics, driving_trajectory, handheld_trajectory
+from .trajectory import default_intrinsics, driving_trajectory, handheld_trajectory, wall_trajectory
 
 __all__ = [
     "Scene",
     "make_scene",
     "handheld_trajectory",
     "driving_trajectory",
+    "wall_trajectory",
     "default_intrinsics",
     "render_frame",
     "render_sequence",

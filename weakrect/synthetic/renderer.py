@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from .scene import DRIVING_CORRIDOR, Scene, make_scene
-from .trajectory import default_intrinsics, driving_trajectory, handheld_trajectory
+from .trajectory import default_intrinsics, driving_trajectory, handheld_trajectory, wall_trajectory
 
 _F32 = np.float32
 #: Sub-pixel samples shaded per block (keeps temporaries in cache).
@@ -355,6 +355,9 @@ def render_sequence(
       frames), in ``make_scene(seed, clear_path=DRIVING_CORRIDOR,
       roadside=True)`` unless ``scene_options`` says otherwise; use a wide size such as KITTI's
       1226x370 or 613x185;
+    * ``"wall"``: ``wall_trajectory(num_frames, seed)``, facing the far wall and closing in on it
+      (planar views), in a room without furniture, ``make_scene(seed, clear_path=(0, 0, 6, 7))``,
+      unless ``scene_options`` says otherwise;
     * an array of N 4x4 camera-to-world poses: rendered as given
       (``num_frames``, ``rot_deg_per_frame`` and ``trans_m_per_frame`` are
       then not used).
@@ -374,8 +377,14 @@ def render_sequence(
             poses = driving_trajectory(num_frames, seed)
             if scene_options is None:
                 scene_options = {"clear_path": DRIVING_CORRIDOR, "roadside": True}
+        elif trajectory == "wall":
+            poses = wall_trajectory(num_frames, seed)
+            if scene_options is None:
+                scene_options = {"clear_path": (0.0, 0.0, 6.0, 7.0)}
         else:
-            raise ValueError(f"trajectory must be 'handheld', 'driving' or an (N, 4, 4) array, not {trajectory!r}")
+            raise ValueError(
+                f"trajectory must be 'handheld', 'driving', 'wall' or an (N, 4, 4) array, not {trajectory!r}"
+            )
     else:
         poses = np.array(trajectory, np.float64)
         if poses.ndim != 3 or poses.shape[1:] != (4, 4):

@@ -282,3 +282,30 @@ def driving_trajectory(
     T[:, :3, 3] = c
     T[:, 3, 3] = 1.0
     return T
+
+
+def wall_trajectory(num_frames: int, seed: int = 0) -> np.ndarray:
+    """Handheld walk towards and away from the far wall (y = 7 m), facing it: planar views.
+
+    Returns ``(num_frames, 4, 4)`` camera-to-world poses ``T_wc``. The camera centre sways between
+    y = 3.0 m (the floor and the side walls in view) and y = 5.2 m (1.8 m from the wall: nothing but
+    the wall in view, the case where a two-view pose is planar-ambiguous), x in 2.2-3.8 m, at about
+    1.4 m height; it pans +-15 deg and tilts +-6 deg about a view straight at the wall, about 0.3 deg
+    and 5 mm a frame. Meant for rooms without furniture (``make_scene(seed, clear_path=(0, 0, 6, 7))``):
+    furniture in front of the wall would give the views off-plane structure.
+    """
+    n = int(num_frames)
+    rng = np.random.default_rng([int(seed), 0x3A11])
+    f = np.arange(n, dtype=np.float64)
+    phase = rng.uniform(0, 2 * np.pi, 8)
+    d2r = np.pi / 180.0
+    yaw = (15.0 * np.sin(2 * np.pi * f / 210 + phase[0]) + 3.0 * np.sin(2 * np.pi * f / 47 + phase[1])) * d2r
+    pitch = (-1.0 + 6.0 * np.sin(2 * np.pi * f / 160 + phase[2])) * d2r
+    roll = 1.5 * np.sin(2 * np.pi * f / 130 + phase[3]) * d2r
+    y = 4.1 + 1.1 * np.sin(2 * np.pi * f / 880 + phase[4])
+    x = 3.0 + 0.8 * np.sin(2 * np.pi * f / 640 + phase[5])
+    z = 1.4 + 0.05 * np.sin(2 * np.pi * f / 90 + phase[6])
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = _cam_rotation(np.pi / 2 + yaw, pitch, roll)  # yaw pi/2: looking along +y
+    poses[:, :3, 3] = np.stack([x, y, z], -1)
+    return poses
