@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.weakrect-installed
 
-.PHONY: install demo test lint format bench bench-train presets clean
+.PHONY: install demo test lint format bench bench-train presets rotations clean
 
 install: $(STAMP)
 
@@ -14,7 +14,9 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev,dask]'
+	# setuptools prints a notice on every editable install of a flat layout (not a problem of this
+	# project's metadata: `pip wheel .` prints none); the install's UserWarnings are silenced
+	PYTHONWARNINGS=ignore::UserWarning $(PY) -m pip install -q -e '.[dev,dask]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -40,6 +42,10 @@ bench-train: $(STAMP)
 
 presets: $(STAMP)
 	$(PY) bench/presets.py
+
+# --rotations pairwise against graph on rendered rooms, planar walls and 7-Scenes (ground truth)
+rotations: $(STAMP)
+	$(PY) bench/rotations.py
 
 clean:
 	rm -rf demo_out bench_out .pytest_cache

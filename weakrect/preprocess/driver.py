@@ -331,7 +331,15 @@ def preprocess(
     out = Path(output_path)
     plans = plan_sequences(discover_sequences(input_path, intrinsics, distortion), config.sampling.every)
     fp = fingerprint(_identity(plans, config))
-    _run_lock = output.prepare_output(out, fp, overwrite, __version__)  # OUTPUT's lock, held until we return
+    lock = output.prepare_output(out, fp, overwrite, __version__)  # OUTPUT's lock, held until the run ends
+    try:
+        return _run(out, plans, config, fp, intrinsics, distortion, overwrite, progress, preset, input_path)
+    finally:
+        lock.release()
+
+
+def _run(out, plans, config, fp, intrinsics, distortion, overwrite, progress, preset, input_path) -> dict[str, Any]:
+    """The run proper, in OUTPUT claimed and locked by :func:`preprocess`."""
     for plan in plans:
         if plan.sequence.kind == "video":
             _cache_video(plan, config.sampling.every, out, progress)

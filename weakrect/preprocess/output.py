@@ -36,7 +36,7 @@ RUN_FILE = ".weakrect-run.json"  # the fingerprint of the run that owns the fold
 WORK_DIR = ".work"  # caches of a run in progress (features, video key frames)
 STATE_DIR = ".weakrect"  # kept across runs: the run lock and the per-video records
 LOCK_FILE = "run.lock"
-CACHE_KINDS = ("features", "frames")
+CACHE_KINDS = ("features", "frames", "poses")
 
 
 class RunLock:
