@@ -123,7 +123,7 @@ def test_cli_end_to_end_and_determinism(small_synthetic, tmp_path):
         "--min-inliers",
         "30",
     ]
-    r1 = runner.invoke(main, ["preprocess", args[0], str(tmp_path / "a"), *args[1:], "-q"])
+    r1 = runner.invoke(main, ["preprocess", args[0], str(tmp_path / "a"), *args[1:], "-q", "--jobs", "1"])
     assert r1.exit_code == 0, r1.output
     assert "total" in r1.output and "kept" in r1.output
     r2 = runner.invoke(main, ["preprocess", args[0], str(tmp_path / "b"), *args[1:], "-q", "--jobs", "2"])
