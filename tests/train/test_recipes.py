@@ -28,6 +28,8 @@ def test_recipes_resolve_to_the_references_settings():
     assert (pairs.loss.geometry_weight, pairs.loss.smooth_weight, pairs.model.pretrained) == (0.5, 0.1, "auto")
     arn = resolve_train_config(ARN_RECIPE, {"datasets": ["d"], "out": "o"})
     assert arn.model.arn and arn.loss.ssim_window == 7 and arn.loss.min_optimize and arn.optim.steps == 100000
+    # the one deviation from sc_depth_pl (tests/train/test_train_stability.py): a detached triplet reference
+    assert arn.loss.rot_triplet_detach and not pairs.loss.rot_triplet_detach
     assert (arn.loss.rot_triplet_margin, arn.loss.rot_triplet_weight, arn.loss.rot_consistency_weight) == (
         0.05,
         0.5,

@@ -53,7 +53,7 @@ def test_samples_hold_the_pair_and_its_K(dataset):
 
 
 def test_positions_cover_each_epoch_once_and_reshuffle(dataset):
-    ds = PairDataset(list_pairs([dataset["dataset"]]), augment=None, seed=3)
+    ds = PairDataset(list_pairs([dataset["dataset"]]), augment=None, seed=3, shuffle=True)
     n = len(ds)
     epoch0 = [ds.item_at(p) for p in range(n)]
     epoch1 = [ds.item_at(p) for p in range(n, 2 * n)]

@@ -126,6 +126,22 @@ def test_arn_trains_with_its_rotation_losses(synth, tmp_path):
     assert any(k.startswith("rotation_net.encoder.conv1") for k in state)
 
 
+def test_the_arns_random_fallback_resumes_exactly(synth, tmp_path):
+    """The fallback's rotations come from the run's own generator, kept in the checkpoint: a run
+    stopped after step 2 and resumed draws at steps 3-4 what the uninterrupted run drew (with torch's
+    global generator, reseeded at every start, it drew step 1's rotations again)."""
+    random_always = {"arn": True, "rot_consistency_min": 10.0, "rot_consistency_fallback": "random"}
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    train(_config(synth, whole, steps=4, **random_always))
+    train(_config(synth, split, steps=2, **random_always))
+    state = load_checkpoint(split / "checkpoints" / "last.pt")["rng"]
+    assert isinstance(state, torch.Tensor) and state.dtype == torch.uint8
+    torch.manual_seed(123)  # what torch's global generator holds has no say
+    train(_config(synth, split, steps=4, resume=True, **random_always))
+    a, b = ([r["rot_consistency"] for r in _metrics(run) if r["split"] == "train"] for run in (whole, split))
+    assert len(a) == len(b) == 4 and b == pytest.approx(a, rel=1e-4)
+
+
 def test_two_datasets_with_a_validation_sequence(synth, tmp_path):
     other = synthetic_pair_dataset(
         tmp_path / "other", num_frames=16, width=W, height=H, seed=1, gap=4, sequence="other"

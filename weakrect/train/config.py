@@ -77,6 +77,11 @@ class LossConfig:
     geometry_weight: float = setting(0.5, "Geometry-consistency loss weight.")
     rot_triplet_weight: float = setting(0.5, "ARN rotation-triplet loss weight.")
     rot_triplet_margin: float = setting(0.05, "ARN rotation-triplet margin, radians.")
+    rot_triplet_detach: bool = setting(
+        False,
+        "ARN triplet: the rotation before rectification is a fixed reference (no gradient), so the hinge "
+        "cannot be met by inflating the predicted rotation (sc_depth_pl lets the gradient in).",
+    )
     rot_consistency_weight: float = setting(0.1, "ARN rotation-consistency loss weight.")
     rot_consistency_min: float = setting(
         0.02, "ARN consistency is on while the predicted rotations' mean |angle| (radians) exceeds this."

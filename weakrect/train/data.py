@@ -175,8 +175,9 @@ class PairDataset(Dataset):
     Augmentation. Raises DatasetError when there are no pairs or a shard is unreadable.
 
     Indexed by stream position (module docstring); ``len`` is the number of pairs, and positions
-    ``0 .. len - 1`` visit every pair once. With ``shuffle`` (the default) position p is pair
-    ``perm[p]`` of a permutation seeded by ``seed``; ``shuffle=False`` makes position i pair i.
+    ``0 .. len - 1`` visit every pair once. By default position i is pair i (a DataLoader shuffles);
+    with ``shuffle`` position p is pair ``perm[p]`` of a permutation seeded by ``seed`` (the trainer's
+    way: samples fixed by (seed, position), whatever the workers).
     Augmentation is a pure function of (seed, position), so with a plain DataLoader call
     :meth:`set_epoch` before each epoch (as with ``DistributedSampler``; not seen by
     ``persistent_workers``) for new augmentations and a new permutation. HDF5 shards are opened
@@ -189,7 +190,7 @@ class PairDataset(Dataset):
         size: tuple[int, int] | None = None,
         augment: bool | Augmentation | None = False,
         seed: int = 0,
-        shuffle: bool = True,
+        shuffle: bool = False,
     ):
         self.pairs = PairReader(source_refs(source))
         if not self.pairs.refs:

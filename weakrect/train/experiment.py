@@ -11,7 +11,9 @@ Each arm trains with the same seeds, budget and recipe where they are comparable
 
 * ``raw``: the raw pairs, SC-SfMLearner's pair recipe (``sc-pairs``): the paper's "Original";
 * ``rectified``: the rectified pairs, the same recipe;
-* ``raw-arn``: the raw pairs, sc_depth_pl's V2 recipe with the ARN (``sc-v2-arn``).
+* ``raw-arn``: the raw pairs, sc_depth_pl's V2 recipe with the ARN (``sc-v2-arn``; its triplet
+  loss passes no gradient into the rotation before rectification, ``loss.rot_triplet_detach``:
+  sc_depth_pl's inflates that rotation without bound on pairs that turn less than its margin).
 
 Every arm is scored on the held-out frames at each checkpoint (the curves) and at the end
 (``evaluate``: median-scaled, against a constant-depth prediction). Writes ``OUT/results.json``

@@ -3,12 +3,19 @@
 Conventions (CONVENTIONS.md): pixels are OpenCV's (the centre of the top-left pixel is (0, 0)), so
 sampling uses ``align_corners=True``; a pose maps target-camera to source-camera coordinates,
 ``X_src = R @ X_tgt + t``. Shapes: images (B, C, H, W), depths (B, 1, H, W), K (B, 3, 3) in pixels.
+
+Everything here runs in fp32, also inside a bf16 autocast region (``full_precision``): bf16 keeps 8
+significant bits, so a pixel coordinate near u = 100 would be rounded to 0.5 px and the entries of a
+small rotation (cos 0.03 = 0.99955) to 1, and the photometric loss would see warps off by up to half
+a pixel, which is as large as the depth signal of a pair at 128 x 96.
 """
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -16,8 +23,31 @@ import torch.nn.functional as F
 
 MIN_Z = 1e-3  # points closer than this to a camera plane are treated as behind it
 BORDER_PX = 1e-3  # round-off slack when deciding that a projection lies inside the image
+LOW_PRECISION = (torch.bfloat16, torch.float16)
+
+F_ = TypeVar("F_", bound=Callable[..., Any])
 
 
+def _fp32(value: Any) -> Any:
+    if isinstance(value, torch.Tensor) and value.dtype in LOW_PRECISION:
+        return value.float()
+    return value
+
+
+def full_precision(fn: F_) -> F_:
+    """Run ``fn`` with autocast off and its bf16/fp16 tensor arguments cast to fp32."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        tensors = [a for a in (*args, *kwargs.values()) if isinstance(a, torch.Tensor)]
+        device = tensors[0].device.type if tensors else "cpu"
+        with torch.autocast(device_type=device, enabled=False):
+            return fn(*(_fp32(a) for a in args), **{k: _fp32(v) for k, v in kwargs.items()})
+
+    return wrapper  # type: ignore[return-value]
+
+
+@full_precision
 def euler2mat(angles: torch.Tensor) -> torch.Tensor:
     """(B, 3) Euler angles (rx, ry, rz), radians -> (B, 3, 3) rotations ``Rx @ Ry @ Rz`` (SC-Depth's)."""
     x, y, z = angles.unbind(-1)
@@ -29,11 +59,13 @@ def euler2mat(angles: torch.Tensor) -> torch.Tensor:
     return rx @ ry @ rz
 
 
+@full_precision
 def pose_vec2mat(vec: torch.Tensor) -> torch.Tensor:
     """(B, 6) pose ``(tx, ty, tz, rx, ry, rz)`` -> (B, 3, 4) ``[R | t]``."""
     return torch.cat([euler2mat(vec[:, 3:]), vec[:, :3].unsqueeze(-1)], dim=2)
 
 
+@full_precision
 def scale_intrinsics(K: Any, sx: float, sy: float) -> Any:
     """K of an image resized by (sx, sy), OpenCV pixel centres: ``c' = (c + 0.5) * s - 0.5``.
 
@@ -56,7 +88,10 @@ def _pixels(h: int, w: int, like: torch.Tensor) -> torch.Tensor:
 
 
 def _to_grid(points: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(B, 3, H*W) pixel-homogeneous points -> grid (B, H, W, 2) in [-1, 1], z and validity (B, 1, H, W)."""
+    """(B, 3, H*W) pixel-homogeneous points -> grid (B, H, W, 2) in [-1, 1], z and validity (B, 1, H, W).
+
+    z is clamped to ``MIN_Z`` (as the references' ``cam2pixel`` does): a point on or behind the
+    camera plane gets a small positive depth, so depth ratios stay finite (it is invalid anyway)."""
     b = points.shape[0]
     z = points[:, 2]
     zc = z.clamp(min=MIN_Z)
@@ -64,7 +99,7 @@ def _to_grid(points: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.
     e = BORDER_PX
     valid = (z > MIN_Z) & (u >= -e) & (u <= w - 1 + e) & (v >= -e) & (v <= h - 1 + e)
     grid = torch.stack([2.0 * u / max(w - 1, 1) - 1.0, 2.0 * v / max(h - 1, 1) - 1.0], -1)
-    return grid.view(b, h, w, 2), z.view(b, 1, h, w), valid.view(b, 1, h, w).to(points.dtype)
+    return grid.view(b, h, w, 2), zc.view(b, 1, h, w), valid.view(b, 1, h, w).to(points.dtype)
 
 
 def sample(img: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
@@ -78,7 +113,7 @@ class Warp:
 
     ``image``: the source image at the target's pixels; ``valid``: 1 where the target point projects
     in front of the source camera and inside its image; ``computed_depth``: the target points' depth
-    in the source camera (from the target depth and the pose); ``projected_depth``: the source depth
+    in the source camera (from the target depth and the pose), at least ``MIN_Z``; ``projected_depth``: the source depth
     map interpolated at the projections (None when no source depth was given).
     """
 
@@ -88,6 +123,7 @@ class Warp:
     projected_depth: torch.Tensor | None
 
 
+@full_precision
 def inverse_warp(
     src_img: torch.Tensor,
     tgt_depth: torch.Tensor,
@@ -106,6 +142,7 @@ def inverse_warp(
     return Warp(sample(src_img, grid), valid, z, projected)
 
 
+@full_precision
 def rotation_warp(img: torch.Tensor, R: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Re-render ``img`` (camera 1) as seen by camera 1 rotated so that ``X1 = R @ X_new``, by the
     homography ``K @ R @ inv(K)``; with R the rotation of camera 0 in camera 1, the result differs from

@@ -168,11 +168,22 @@ def photo_and_geometry_loss(
     return masked_mean(photo, mask), masked_mean(geometry, mask)
 
 
-def rotation_triplet_loss(rot_before: torch.Tensor, rot_after: torch.Tensor, margin: float) -> torch.Tensor:
+def rotation_triplet_loss(
+    rot_before: torch.Tensor, rot_after: torch.Tensor, margin: float, detach_before: bool = False
+) -> torch.Tensor:
     """ARN's triplet loss: the rotation left after rectification (``rot_after``, predicted between
     the first frame and the rotation-warped second) must be smaller, by ``margin``, than the one
-    predicted before it; (B, 3) Euler angles, radians, compared per component."""
-    return (rot_after.abs() - rot_before.abs() + margin).clamp(min=0).mean()
+    predicted before it; (B, 3) Euler angles, radians, compared per component.
+
+    sc_depth_pl lets the gradient into ``|rot_before|`` too, and that term only ever asks for a larger
+    predicted rotation: where a pair turns less than ``margin`` about an axis (most pairs of handheld
+    video about most axes) the hinge cannot be met by the true rotation, so it inflates the
+    prediction without bound (the seed-1 collapse of the experiment's ARN arm). With
+    ``detach_before`` ``rot_before`` is the fixed reference of the hinge: the gradient reaches the
+    rectifying rotation only through the image it warps (``rot_after``), asking for a warp that
+    leaves less rotation, not for a larger angle."""
+    before = rot_before.detach() if detach_before else rot_before
+    return (rot_after.abs() - before.abs() + margin).clamp(min=0).mean()
 
 
 @dataclass
@@ -196,6 +207,7 @@ def rotation_consistency_loss(
     detach: bool = False,
     fallback: str = "constant",
     random_max: float = 0.05,
+    generator: torch.Generator | None = None,
 ) -> RotationConsistency:
     """ARN's consistency loss. ``rot`` (B, 3) is the ARN's rotation of the pair (frame 0, frame 1) and
     ``img1_rect`` frame 1 warped by it; ``arn(a, b)`` predicts the rotation that warps ``b`` onto ``a``.
@@ -205,13 +217,16 @@ def rotation_consistency_loss(
     rot|``. With ``detach`` the target ``rot`` and ``img1_rect`` pass no gradient to this term; without
     it (sc_depth_pl) both do. Outside the band, ``fallback="constant"`` (sc_depth_pl) gives the
     constant ``low`` (no gradient); ``"random"`` warps frame 1 by a known rotation, each angle uniform
-    in [-random_max, random_max), and the ARN must recover that."""
+    in [-random_max, random_max), and the ARN must recover that; the angles are drawn from
+    ``generator`` (on the CPU; torch's global generator when None), which a training run keeps in
+    its checkpoint so that a resumed run draws what the uninterrupted one would have."""
     level = float(rot.detach().abs().mean())
     if level > low and (high is None or level < high):
         target, warped = (rot.detach(), img1_rect.detach()) if detach else (rot, img1_rect)
         source = "predicted"
     elif fallback == "random":
-        target = (torch.rand_like(rot.detach()) * 2 - 1) * random_max
+        draw = torch.rand(rot.shape, generator=generator, dtype=torch.float32)
+        target = (draw.to(device=rot.device, dtype=rot.dtype) * 2 - 1) * random_max
         warped, _ = rotation_warp(img1, euler2mat(target), K)
         source = "random"
     else:

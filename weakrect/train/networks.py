@@ -8,7 +8,10 @@
   same convention; the second frame warped by it is (nearly) a pure translation of the first. Its
   head is not scaled (sc_depth_pl's ``RotDecoder``), and it looks at the pair at half resolution.
 
-All of them take images normalised by ``weakrect.train.data.normalize``.
+All of them take images normalised by ``weakrect.train.data.normalize``. Their last layers (the
+disparity heads, the pose and rotation regressions) run in fp32 also under bf16 autocast: a bf16
+sigmoid rounds to exactly 1 (disparity 10.01) for inputs above about 6.2, where its gradient
+vanishes, and quantises disparity to steps of 1/16 near 10; a bf16 mean over the head's cells keeps 8 bits.
 """
 
 from __future__ import annotations
@@ -25,6 +28,11 @@ POSE_SCALE = 0.01  # sc_depth_pl PoseDecoder: ``0.01 * out``
 ROTATION_SCALE = 1.0  # sc_depth_pl RotDecoder: the mean of the last convolution, unscaled
 DECODER_CHANNELS = (16, 32, 64, 128, 256)
 NUM_SCALES = 4
+
+
+def _fp32_region(like: torch.Tensor) -> torch.autocast:
+    """Autocast off on ``like``'s device: what runs inside computes in the dtype it is given."""
+    return torch.autocast(device_type=like.device.type, enabled=False)
 
 
 class ConvBlock(nn.Module):
@@ -70,7 +78,8 @@ class DepthDecoder(nn.Module):
                 x = torch.cat([x, features[i - 1]], 1)
             x = self.upconv1[i](x)
             if i < NUM_SCALES:
-                out[i] = DISP_ALPHA * torch.sigmoid(self.dispconv[i](x)) + DISP_BETA
+                with _fp32_region(x):
+                    out[i] = DISP_ALPHA * torch.sigmoid(self.dispconv[i](x.float())) + DISP_BETA
         return out
 
 
@@ -114,8 +123,10 @@ class _PairRegressor(nn.Module):
         if self.downsample:  # the authors' ARN looks at half resolution (RectifyNet.forward)
             h, w = x.shape[-2:]
             x = F.interpolate(x, size=(h // 2, w // 2), mode="bilinear", align_corners=True)
-        out = self.head(self.squeeze(self.encoder(x)[-1]))
-        return self.scale * out.mean(dim=(2, 3)).view(-1, self.outputs)
+        out = self.head[:-1](self.squeeze(self.encoder(x)[-1]))
+        with _fp32_region(out):
+            out = self.head[-1](out.float())
+            return self.scale * out.mean(dim=(2, 3)).view(-1, self.outputs)
 
 
 class PoseResNet(_PairRegressor):

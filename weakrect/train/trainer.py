@@ -6,7 +6,8 @@ A plain PyTorch loop. One run lives in one folder::
                                     the datasets' fingerprints
     RUN/metrics.jsonl               one JSON object per logged step (train) or validation
     RUN/model.pt                    the weights alone (what eval reads and what to share), step, config
-    RUN/checkpoints/last.pt         weights, optimiser state, step, config (what --resume reads);
+    RUN/checkpoints/last.pt         weights, optimiser state, the training generator's state, step,
+                                    config (what --resume reads);
                                     both rewritten atomically at every checkpoint
     RUN/checkpoints/step_XXXXXXX.pt with keep_checkpoints, a copy at every checkpoint
 
@@ -50,6 +51,8 @@ LAST = "last.pt"
 MODEL = "model.pt"  # the weights alone, beside the run's checkpoints
 # what the networks' input is, recorded with the weights: images in [0, 1], then data.normalize
 INPUT_NORMALISATION = {"mean": IMAGE_MEAN, "std": IMAGE_STD}
+RNG_KEY = "rng"  # in checkpoints/last.pt: the state of the training's generator (training_losses)
+RNG_SEED_OFFSET = 7919  # the generator's seed is optim.seed plus this (not torch's global seed)
 
 
 @dataclass
@@ -88,10 +91,17 @@ def resolve_device(name: str | None) -> torch.device:
 
 
 def training_losses(
-    model: SCDepth, img0: torch.Tensor, img1: torch.Tensor, K: torch.Tensor, cfg: TrainConfig
+    model: SCDepth,
+    img0: torch.Tensor,
+    img1: torch.Tensor,
+    K: torch.Tensor,
+    cfg: TrainConfig,
+    generator: torch.Generator | None = None,
 ) -> dict[str, torch.Tensor]:
     """The weighted loss and each term for a batch of pairs ((B, 3, H, W) normalised as
-    ``data.normalize`` does, which ``PairDataset`` samples are; K (B, 3, 3))."""
+    ``data.normalize`` does, which ``PairDataset`` samples are; K (B, 3, 3)). ``generator`` draws the
+    ARN's random fallback rotations. With the ARN, ``rot_before`` and ``rot_after`` (the mean
+    predicted ``|angle|`` before and after rectification, radians) are reported, not optimised."""
     terms: dict[str, torch.Tensor] = {}
     valid1 = None
     lc = cfg.loss
@@ -102,7 +112,12 @@ def training_losses(
         # (triplet), and the rotation from the warped 1 back to 1 must be the one applied (consistency).
         rot = arn(img0, img1)
         img1_rect, valid1 = rotation_warp(img1, euler2mat(rot), K)
-        terms["rot_triplet"] = losses.rotation_triplet_loss(rot, arn(img0, img1_rect), lc.rot_triplet_margin)
+        rot_after = arn(img0, img1_rect)
+        terms["rot_triplet"] = losses.rotation_triplet_loss(
+            rot, rot_after, lc.rot_triplet_margin, lc.rot_triplet_detach
+        )
+        terms["rot_before"] = rot.detach().abs().mean()
+        terms["rot_after"] = rot_after.detach().abs().mean()
         terms["rot_consistency"] = losses.rotation_consistency_loss(
             arn,
             img1,
@@ -114,6 +129,7 @@ def training_losses(
             detach=lc.rot_consistency_detach,
             fallback=lc.rot_consistency_fallback,
             random_max=lc.rot_random_max,
+            generator=generator,
         ).loss
         img1 = img1_rect
     b = img0.shape[0]
@@ -216,12 +232,15 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
 
 @torch.no_grad()
 def _validate(model: SCDepth, dataset: PairDataset, cfg: TrainConfig, device: torch.device) -> dict[str, float]:
-    """Mean loss terms over the validation pairs (no augmentation, networks in eval mode)."""
+    """Mean loss terms over the validation pairs (no augmentation, networks in eval mode; the ARN's
+    random fallback from a generator of its own, the same at every validation)."""
     model.eval()
+    generator = torch.Generator().manual_seed(0)
     sums: dict[str, float] = {}
     count = 0
     for batch in make_loader(dataset, cfg.data.batch_size, 0, len(dataset)):
-        terms = training_losses(model, batch["img0"].to(device), batch["img1"].to(device), batch["K"].to(device), cfg)
+        img0, img1, K = (batch[k].to(device) for k in ("img0", "img1", "K"))
+        terms = training_losses(model, img0, img1, K, cfg, generator)
         n = batch["img0"].shape[0]
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + float(v) * n
@@ -316,7 +335,9 @@ def _train(
 
     train_refs, val_refs = split_pairs(list_pairs(cfg.datasets), cfg.data.val_fraction)
     size = (cfg.data.width, cfg.data.height) if cfg.data.width is not None and cfg.data.height is not None else None
-    train_set = PairDataset(train_refs, size, Augmentation() if cfg.data.augment else None, cfg.optim.seed)
+    train_set = PairDataset(
+        train_refs, size, Augmentation() if cfg.data.augment else None, cfg.optim.seed, shuffle=True
+    )
     val_set = PairDataset(val_refs, train_set.size, None, cfg.optim.seed, shuffle=False) if val_refs else None
     total = cfg.optim.steps or math.ceil((cfg.optim.epochs or DEFAULT_EPOCHS) * len(train_set) / cfg.data.batch_size)
 
@@ -337,6 +358,11 @@ def _train(
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, betas=(0.9, 0.999))
     if ckpt is not None and "optimizer" in ckpt:
         optimizer.load_state_dict(ckpt["optimizer"])
+    # the training's own random draws (the ARN's random fallback rotations), apart from torch's
+    # global generator and kept in the checkpoint, so that a resumed run draws the same
+    generator = torch.Generator().manual_seed(cfg.optim.seed + RNG_SEED_OFFSET)
+    if ckpt is not None and ckpt.get(RNG_KEY) is not None:
+        generator.set_state(ckpt[RNG_KEY])
     del ckpt
 
     ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -368,7 +394,7 @@ def _train(
         }
         weights = {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
         _atomic_torch_save({"weights": weights, **about}, run / MODEL)
-        state = {"model": weights, "optimizer": optimizer.state_dict(), **about}
+        state = {"model": weights, "optimizer": optimizer.state_dict(), RNG_KEY: generator.get_state(), **about}
         _atomic_torch_save(state, last)
         if cfg.runtime.keep_checkpoints:
             _atomic_torch_save(state, ckpt_dir / f"step_{step:07d}.pt")
@@ -394,7 +420,7 @@ def _train(
             for batch in loader:
                 img0, img1, K = (batch[k].to(device, non_blocking=True) for k in ("img0", "img1", "K"))
                 with autocast(device, precision):
-                    terms = training_losses(model, img0, img1, K, cfg)
+                    terms = training_losses(model, img0, img1, K, cfg, generator)
                 values = {k: float(v.detach()) for k, v in terms.items()}
                 loss = values["loss"]
                 if not math.isfinite(loss):
