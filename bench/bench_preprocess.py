@@ -1,9 +1,12 @@
 """`make bench`: weakrect preprocess against a naive one-process baseline on the same input.
 
-Input: a 640x480 synthetic handheld sequence (default 200 frames), --every 10 --k 10.
-Prints candidate pairs per second, time per stage and peak memory for both, and the accuracy
-of both on the exact ground truth. `--long 2000` also measures peak memory on a long sequence
-(rendered at key frames only, which is all the pipeline reads at --every 10).
+Inputs: 640x480 synthetic handheld sequences (default 200 and 600 frames), --every 10 --k 10.
+Prints candidate pairs per second, time per stage and peak memory for both, the accuracy of both
+on the exact ground truth, and a table of every input side by side with weakrect's speed-up over
+both naive variants. A `--rotations graph` run on the first input prints the averaging's share of
+its run time, and the averaging alone is timed on a synthetic band graph (`--graph-keys`).
+`--long 2000` also measures peak memory on a long sequence (rendered at key frames only, which is
+all the pipeline reads at --every 10).
 """
 
 from __future__ import annotations
@@ -50,10 +53,12 @@ def gt_R(raw: Path, f0: str, f1: str) -> np.ndarray:
     return groundtruth.frame_relative_pose(raw, f0, f1)[0]
 
 
-def naive(raw: Path, out: Path, every: int, k: int, threads: int) -> dict:
+def naive(raw: Path, out: Path, every: int, k: int, threads: int, limit: int = 0) -> dict:
     """The obvious per-pair pipeline: decode, SIFT both, BFMatcher knn, ratio, GMS, findEssentialMat, recoverPose.
 
-    ``threads`` 0 leaves OpenCV's own threading as the obvious script would (every core).
+    ``threads`` 0 leaves OpenCV's own threading as the obvious script would (every core). ``limit``
+    > 0 runs only the first ``limit`` candidate pairs (its work per pair does not depend on the
+    input's length, so its rate is that of the whole input).
     """
     cv2.setNumThreads(threads if threads > 0 else -1)
     names = sorted(p.name for p in raw.glob("*.color.png"))
@@ -65,51 +70,51 @@ def naive(raw: Path, out: Path, every: int, k: int, threads: int) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     with h5py.File(out / "naive.h5", "w") as h5:
-        for i in range(len(keys)):
-            for j in range(i + 1, min(i + k + 1, len(keys))):
-                n += 1
-                t = time.perf_counter()
-                a = cv2.imread(str(raw / keys[i]))
-                b = cv2.imread(str(raw / keys[j]))
-                timings["decode"] += time.perf_counter() - t
-                t = time.perf_counter()
-                ka, da = sift.detectAndCompute(cv2.cvtColor(a, cv2.COLOR_BGR2GRAY), None)
-                kb, db = sift.detectAndCompute(cv2.cvtColor(b, cv2.COLOR_BGR2GRAY), None)
-                timings["sift"] += time.perf_counter() - t
-                t = time.perf_counter()
-                knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
-                good = [m for m, s in knn if m.distance < 0.8 * s.distance]
-                timings["match"] += time.perf_counter() - t
-                t = time.perf_counter()
-                good = cv2.xfeatures2d.matchGMS((640, 480), (640, 480), ka, kb, good)
-                timings["gms"] += time.perf_counter() - t
-                if len(good) < 8:
-                    continue
-                t = time.perf_counter()
-                p0 = np.float64([ka[m.queryIdx].pt for m in good])
-                p1 = np.float64([kb[m.trainIdx].pt for m in good])
-                try:
-                    E, mask = cv2.findEssentialMat(p0, p1, K, cv2.RANSAC, 0.999, 1.0)
-                    _, R, tvec, _ = cv2.recoverPose(E[:3], p0, p1, K, mask=mask)
-                except cv2.error:
-                    timings["pose"] += time.perf_counter() - t
-                    continue
+        pairs = [(i, j) for i in range(len(keys)) for j in range(i + 1, min(i + k + 1, len(keys)))]
+        for i, j in pairs[:limit] if limit > 0 else pairs:
+            n += 1
+            t = time.perf_counter()
+            a = cv2.imread(str(raw / keys[i]))
+            b = cv2.imread(str(raw / keys[j]))
+            timings["decode"] += time.perf_counter() - t
+            t = time.perf_counter()
+            ka, da = sift.detectAndCompute(cv2.cvtColor(a, cv2.COLOR_BGR2GRAY), None)
+            kb, db = sift.detectAndCompute(cv2.cvtColor(b, cv2.COLOR_BGR2GRAY), None)
+            timings["sift"] += time.perf_counter() - t
+            t = time.perf_counter()
+            knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
+            good = [m for m, s in knn if m.distance < 0.8 * s.distance]
+            timings["match"] += time.perf_counter() - t
+            t = time.perf_counter()
+            good = cv2.xfeatures2d.matchGMS((640, 480), (640, 480), ka, kb, good)
+            timings["gms"] += time.perf_counter() - t
+            if len(good) < 8:
+                continue
+            t = time.perf_counter()
+            p0 = np.float64([ka[m.queryIdx].pt for m in good])
+            p1 = np.float64([kb[m.trainIdx].pt for m in good])
+            try:
+                E, mask = cv2.findEssentialMat(p0, p1, K, cv2.RANSAC, 0.999, 1.0)
+                _, R, tvec, _ = cv2.recoverPose(E[:3], p0, p1, K, mask=mask)
+            except cv2.error:
                 timings["pose"] += time.perf_counter() - t
-                t = time.perf_counter()
-                R0, R1 = geometry.rectifying_rotations(R)
-                cfg = rectify.RectifyConfig()
-                plan = rectify.plan_crop(K, None, R0, R1, (640, 480), cfg)
-                if plan.rect is None:
-                    continue
-                pair = rectify.rectify_pair(
-                    cv2.cvtColor(a, cv2.COLOR_BGR2RGB), cv2.cvtColor(b, cv2.COLOR_BGR2RGB), K, None, R0, R1, plan, cfg
-                )
-                timings["warp"] += time.perf_counter() - t
-                t = time.perf_counter()
-                g = h5.create_group(f"pairs/{n:06d}")
-                g["image0"], g["image1"] = pair.image0, pair.image1
-                timings["write"] += time.perf_counter() - t
-                errors.append(geometry.rotation_angle_deg(R1 @ gt_R(raw, keys[i], keys[j]) @ R0.T))
+                continue
+            timings["pose"] += time.perf_counter() - t
+            t = time.perf_counter()
+            R0, R1 = geometry.rectifying_rotations(R)
+            cfg = rectify.RectifyConfig()
+            plan = rectify.plan_crop(K, None, R0, R1, (640, 480), cfg)
+            if plan.rect is None:
+                continue
+            pair = rectify.rectify_pair(
+                cv2.cvtColor(a, cv2.COLOR_BGR2RGB), cv2.cvtColor(b, cv2.COLOR_BGR2RGB), K, None, R0, R1, plan, cfg
+            )
+            timings["warp"] += time.perf_counter() - t
+            t = time.perf_counter()
+            g = h5.create_group(f"pairs/{n:06d}")
+            g["image0"], g["image1"] = pair.image0, pair.image1
+            timings["write"] += time.perf_counter() - t
+            errors.append(geometry.rotation_angle_deg(R1 @ gt_R(raw, keys[i], keys[j]) @ R0.T))
     wall = time.perf_counter() - start
     return {
         "pairs": n,
@@ -122,7 +127,9 @@ def naive(raw: Path, out: Path, every: int, k: int, threads: int) -> dict:
     }
 
 
-def weakrect_run(raw: Path, out: Path, jobs: int, every: int, matcher: str = "auto") -> dict:
+def weakrect_run(
+    raw: Path, out: Path, jobs: int, every: int, matcher: str = "auto", rotations: str = "pairwise"
+) -> dict:
     """Run `weakrect preprocess` in a child process (its own peak memory) and read back its timings.
 
     The output is cleared first: a finished dataset of the same configuration would be reused.
@@ -133,9 +140,10 @@ def weakrect_run(raw: Path, out: Path, jobs: int, every: int, matcher: str = "au
         "from weakrect.preprocess import PreprocessConfig, preprocess\n"
         "t = Counter(); n = [0]\n"
         "def prog(e, **i):\n"
-        "    if e in ('unit', 'features'): t.update(i['timings'])\n"
+        "    if e in ('unit', 'features', 'poses'): t.update(i['timings'])\n"
         f"s = time.perf_counter(); m = preprocess({str(raw)!r}, {str(out)!r}, "
-        f"PreprocessConfig.from_dict({{'sampling': {{'every': {every}}}}}), jobs={jobs}, overwrite=True, "
+        f"PreprocessConfig.from_dict({{'sampling': {{'every': {every}}}, 'pose': {{'rotations': {rotations!r}}}}}), "
+        f"jobs={jobs}, overwrite=True, "
         f"progress=prog, matcher={matcher!r})\n"
         "w = time.perf_counter() - s\n"
         "from joblib.externals.loky import get_reusable_executor\n"
@@ -144,7 +152,8 @@ def weakrect_run(raw: Path, out: Path, jobs: int, every: int, matcher: str = "au
         "           resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024\n"
         "print(json.dumps({'pairs': m['totals']['candidate_pairs'], 'kept': m['num_pairs'], 'wall_s': w,\n"
         "                  'pairs_per_s': m['totals']['candidate_pairs'] / w, 'timings': dict(t),\n"
-        "                  'peak_rss_mb': peak, 'matcher': m['options']['matcher']}))\n"
+        "                  'peak_rss_mb': peak, 'matcher': m['options']['matcher'],\n"
+        "                  'graph_s': sum((q.get('graph') or {}).get('seconds', 0.0) for q in m['sequences'])}))\n"
     )
     result = json.loads(subprocess.check_output([sys.executable, "-c", code]).decode().strip().splitlines()[-1])
     errors = []
@@ -170,52 +179,125 @@ def show(name: str, r: dict) -> None:
     )
 
 
+NAIVE = {1: "1 OpenCV thread", 0: "OpenCV threads"}
+
+
+def table(rows: list[dict]) -> None:
+    """Every input side by side: rates, speed-ups over both naive variants, accuracy."""
+    cells = {}
+
+    def cell(label: str, fn) -> None:
+        cells[label] = [fn(r) for r in rows]
+
+    def rate(r: dict | None) -> str:
+        return "-" if r is None else f"{r['pairs_per_s']:.2f}"
+
+    def residual(r: dict | None) -> str:
+        return "-" if r is None or r["residual_deg_mean"] is None else f"{r['residual_deg_mean']:.4f}"
+
+    cell("candidate pairs", lambda r: str(r["ours"]["pairs"]))
+    cell(f"weakrect --jobs {rows[0]['jobs']}, pairs/s", lambda r: rate(r["ours"]))
+    cell("  matcher", lambda r: r["ours"]["matcher"])
+    for threads, label in NAIVE.items():
+        cell(f"naive, {label}, pairs/s", lambda r, t=threads: rate(r["naive"].get(t)))
+    for threads, label in NAIVE.items():
+        cell(
+            f"speed-up over naive ({label})",
+            lambda r, t=threads: (
+                f"{r['ours']['pairs_per_s'] / r['naive'][t]['pairs_per_s']:.1f}x" if t in r["naive"] else "-"
+            ),
+        )
+    cell("residual weakrect, deg", lambda r: residual(r["ours"]))
+    cell("residual naive (1 thread), deg", lambda r: residual(r["naive"].get(1)))
+    width = max(len(k) for k in cells) + 2
+    print()
+    print(f"{'summary':<{width}}" + "".join(f"{str(r['frames']) + ' frames':>14}" for r in rows))
+    for label, values in cells.items():
+        print(f"{label:<{width}}" + "".join(f"{v:>14}" for v in values))
+    print()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--frames", type=int, nargs="+", default=[200, 600], help="inputs' lengths, side by side")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--long", type=int, default=2000, help="frames of the long sequence for the memory check (0: skip)")
     ap.add_argument("--skip-naive", action="store_true")
     ap.add_argument(
         "--skip-threaded-naive", action="store_true", help="run the naive baseline on one OpenCV thread only"
     )
+    ap.add_argument(
+        "--naive-pairs",
+        type=int,
+        default=0,
+        help="run the naive baseline on only the first N candidate pairs of each input (0: all; its rate per "
+        "pair does not depend on the input's length)",
+    )
     ap.add_argument("--repeat", type=int, default=3, help="weakrect runs; the median one is reported")
+    ap.add_argument("--skip-graph", action="store_true", help="no --rotations graph run")
+    ap.add_argument(
+        "--graph-keys", type=int, default=10000, help="key frames of the synthetic graph to average (0: skip)"
+    )
     args = ap.parse_args()
     every = 10
-    # Both pipelines read only the key frames, so only those are rendered; both then run at
-    # --every 1 on them, which is the same work as --every 10 on the full sequence.
-    raw = render(ROOT / f"keys{args.frames}", args.frames, every, all_frames=False)
-    print(f"input: key frames of a {args.frames}-frame synthetic 640x480 sequence, --every {every} --k 10")
-    # this machine's speed drifts from run to run: weakrect (seconds) runs --repeat times and
-    # its median run is compared; the naive baseline runs once (minutes, so it averages itself)
-    runs = sorted(
-        (weakrect_run(raw, ROOT / "weakrect", args.jobs, 1) for _ in range(args.repeat)), key=lambda r: r["wall_s"]
-    )
-    ours = runs[len(runs) // 2]
-    show(f"weakrect --jobs {args.jobs}", ours)
-    if len(runs) > 1:
-        rates = ", ".join(f"{r['pairs_per_s']:.1f}" for r in runs)
-        print(f"{'':<22} {len(runs)} runs: {rates} pairs/s (median shown)")
-    if not args.skip_naive:
-        # The issue's baseline runs "in one process": one OpenCV thread, as weakrect's workers.
-        # The same script left to OpenCV's own threading (every core) is shown beside it.
-        for threads in (1,) if args.skip_threaded_naive else (1, 0):
-            base = naive(raw, ROOT / "naive", 1, 10, threads)
-            label = "1 OpenCV thread" if threads == 1 else "OpenCV threads"
-            show(f"naive, {label}", base)
-            print(f"speed-up over naive ({label}): {ours['pairs_per_s'] / base['pairs_per_s']:.1f}x")
+    rows = []
+    for frames in args.frames:
+        # Both pipelines read only the key frames, so only those are rendered; both then run at
+        # --every 1 on them, which is the same work as --every 10 on the full sequence.
+        raw = render(ROOT / f"keys{frames}", frames, every, all_frames=False)
+        print(f"input: key frames of a {frames}-frame synthetic 640x480 sequence, --every {every} --k 10")
+        # this machine's speed drifts from run to run: weakrect (seconds) runs --repeat times and
+        # its median run is compared; the naive baseline runs once (minutes, so it averages itself)
+        runs = sorted(
+            (weakrect_run(raw, ROOT / "weakrect", args.jobs, 1) for _ in range(args.repeat)),
+            key=lambda r: r["wall_s"],
+        )
+        ours = runs[len(runs) // 2]
+        show(f"weakrect --jobs {args.jobs}", ours)
+        if len(runs) > 1:
+            rates = ", ".join(f"{r['pairs_per_s']:.1f}" for r in runs)
+            print(f"{'':<22} {len(runs)} runs: {rates} pairs/s (median shown)")
+        row = {"frames": frames, "jobs": args.jobs, "raw": raw, "ours": ours, "naive": {}}
+        if not args.skip_naive:
+            # The issue's baseline runs "in one process": one OpenCV thread, as weakrect's workers.
+            # The same script left to OpenCV's own threading (every core) is shown beside it.
+            for threads in (1,) if args.skip_threaded_naive else (1, 0):
+                base = naive(raw, ROOT / "naive", 1, 10, threads, args.naive_pairs)
+                label = NAIVE[threads]
+                show(f"naive, {label}", base)
+                print(f"speed-up over naive ({label}): {ours['pairs_per_s'] / base['pairs_per_s']:.1f}x")
+                row["naive"][threads] = base
+        rows.append(row)
+    table(rows)
+    if not args.skip_graph:
+        first = rows[0]
+        g = weakrect_run(first["raw"], ROOT / "weakrect_graph", args.jobs, 1, rotations="graph")
+        show(f"--rotations graph {first['frames']}", g)
+        print(
+            f"{'':<22} graph stage (averaging, main process): {g['graph_s']:.2f} s of {g['wall_s']:.1f} s wall "
+            f"({g['graph_s'] / g['wall_s']:.1%})"
+        )
+    if args.graph_keys:
+        from graph_scale import time_averaging  # bench/ is this script's folder, first on sys.path
+
+        r = time_averaging(args.graph_keys, 10)
+        print(
+            f"graph averaging alone, synthetic band graph of {r['keys']} key frames ({r['edges']} edges, k=10): "
+            f"{r['seconds']:.1f} s ({r['cpu_s']:.1f} s CPU), pair error {r['pair_error_deg_mean']:.4f} deg"
+        )
     if args.long:
         keys = render(ROOT / f"keys{args.long}", args.long, every, all_frames=False)
         long = weakrect_run(keys, ROOT / "weakrect_long", args.jobs, 1)
         show(f"weakrect {args.long} frames", long)
         # memory against length with the same matcher (the int8 one loads torch: a fixed cost)
+        first = rows[0]
         same = (
-            ours
-            if long["matcher"] == ours["matcher"]
-            else weakrect_run(raw, ROOT / "weakrect", args.jobs, 1, long["matcher"])
+            first["ours"]
+            if long["matcher"] == first["ours"]["matcher"]
+            else weakrect_run(first["raw"], ROOT / "weakrect", args.jobs, 1, long["matcher"])
         )
         print(
-            f"peak memory, matcher {long['matcher']}: {same['peak_rss_mb']:.0f} MB at {args.frames} frames, "
+            f"peak memory, matcher {long['matcher']}: {same['peak_rss_mb']:.0f} MB at {first['frames']} frames, "
             f"{long['peak_rss_mb']:.0f} MB at {args.long} frames"
         )
     return 0
