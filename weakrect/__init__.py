@@ -10,16 +10,8 @@ torch nor h5py:
 
 from ._version import __version__
 
-# The names weakrect.api provides, imported by __getattr__ on first access.
-_API = (
-    "PairDataset",
-    "RectifiedPair",
-    "RelativePose",
-    "WeakrectDataset",
-    "estimate_relative_pose",
-    "open_dataset",
-    "rectify_pair",
-)
+# The names weakrect.api provides (its own module imports only numpy), imported on first access.
+from .api import __all__ as _API
 
 __all__ = ["__version__", *_API]
 

@@ -309,22 +309,19 @@ def translation_given_rotation(
     err = np.abs(e) / np.sqrt(np.maximum(g, 1e-300))
     costs = np.square(np.minimum(err, threshold_px)).sum(axis=1)
     t = hyps[int(np.argmin(costs))]
-    for _ in range(3):
-        err = sampson_error_px(points0, points1, K, R, t)
-        inliers = err <= threshold_px
+    h0, h1 = _homogeneous(points0), _homogeneous(points1)
+    for step in range(4):
+        _, _, e_px, g = _sampson_parts(_fundamental(K, R, t, Kinv), h0, h1)
+        g = np.maximum(g, 1e-300)
+        inliers = np.abs(e_px) / np.sqrt(g) <= threshold_px
         if inliers.sum() < 5:
             return None
-        F = _fundamental(K, R, t, Kinv)
-        _, _, _, g = _sampson_parts(F, _homogeneous(points0[inliers]), _homogeneous(points1[inliers]))
+        if step == 3:
+            break
         # x1^T F x0 in pixels equals t . a in normalised coordinates, so weighting each row by the
         # Sampson normaliser 1 / sqrt(g) makes the fit minimise the pixel Sampson error
-        w = 1.0 / np.sqrt(np.maximum(g, 1e-300))
-        _, _, vt = np.linalg.svd(a[inliers] * w[:, None], full_matrices=False)
+        _, _, vt = np.linalg.svd(a[inliers] / np.sqrt(g[inliers])[:, None], full_matrices=False)
         t = vt[-1]
-    err = sampson_error_px(points0, points1, K, R, t)
-    inliers = err <= threshold_px
-    if inliers.sum() < 5:
-        return None
     # depth of each point in camera 0: d0 (R x0 x x1) = x1 x t
     d0 = np.einsum("ij,ij->i", np.cross(x1[inliers], t), a[inliers])
     if np.count_nonzero(d0 > 0) < np.count_nonzero(d0 < 0):

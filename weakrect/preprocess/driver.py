@@ -267,16 +267,7 @@ def _average(w: SequenceWork, config: PreprocessConfig, fp: str) -> dict[str, An
             raise WeakrectError(f"the two-view cache of {w.plan.sequence.name!r} unit {unit.index} is unreadable")
         summaries.append(summary)
     averaged = graph.average_sequence(len(w.plan.key_names), summaries, config)
-    trusted = {
-        (int(i), int(j))
-        for summary in summaries
-        for (i, j), reason in zip(summary["pairs"], summary["reason"])
-        if reason in graph.TRUSTED
-    }
-    rotations = {
-        unit.index: {(i, j): graph.pair_rotation(averaged, i, j, (i, j) in trusted) for i, j in unit.pairs}
-        for unit in w.units
-    }
+    rotations = {unit.index: {(i, j): graph.pair_rotation(averaged, i, j) for i, j in unit.pairs} for unit in w.units}
     w.plan.graph = {**averaged["stats"], "key_frames": len(w.plan.key_names), "seconds": time.perf_counter() - t0}
     return rotations
 

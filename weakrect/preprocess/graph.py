@@ -126,14 +126,20 @@ def load_views(path: str | os.PathLike) -> tuple[dict[tuple[int, int], TwoView],
     return views, [str(x) for x in data["corrupt"]]
 
 
+def _components(num_keys: int, edges: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of the graph of ``edges`` (E, 2) over ``num_keys`` frames: their count and
+    each frame's label (a frame without an edge is a component of its own)."""
+    adjacency = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(num_keys, num_keys))
+    return connected_components(adjacency, directed=False)
+
+
 def _solve(num_keys: int, edges: np.ndarray, R: np.ndarray, config: PreprocessConfig):
     """Average each connected component of (edges); orientations (NaN: unplaced) and component labels."""
     orientations = np.full((num_keys, 3, 3), np.nan)
     component = np.full(num_keys, -1)
     if not len(edges):
         return orientations, component
-    adjacency = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(num_keys, num_keys))
-    count, labels = connected_components(adjacency, directed=False)
+    count, labels = _components(num_keys, edges)
     for c in range(count):
         frames = np.flatnonzero(labels == c)
         if len(frames) < 2:
@@ -172,8 +178,9 @@ def average_sequence(num_keys: int, summaries: list[dict[str, np.ndarray]], conf
     pulls its neighbours. Each connected component has its own gauge.
 
     Returns ``orientations`` (num_keys, 3, 3) world-to-camera rotations (NaN: unplaced),
-    ``component`` (num_keys,) (-1: unplaced), ``trusted_component`` (num_keys,): the components of
-    the agreeing edges the pairwise filter trusts (-1: none). A pair the pairwise filter rejects is
+    ``component`` (num_keys,) (-1: unplaced), ``trusted_pairs``: the pairs the pairwise filter
+    keeps, ``trusted_component`` (num_keys,): the components of the agreeing edges among them (-1:
+    none). A pair the pairwise filter rejects is
     rectified from the graph only when trusted pairs join its frames: otherwise its rotation rests
     on ambiguous poses alone, which a long planar stretch can bias consistently. Plus counts for
     the manifest.
@@ -182,7 +189,13 @@ def average_sequence(num_keys: int, summaries: list[dict[str, np.ndarray]], conf
     orientations = np.full((num_keys, 3, 3), np.nan)
     component = np.full(num_keys, -1)
     stats = {"edges": 0, "agreeing_edges": 0, "frames": 0, "components": 0}
-    empty = {"orientations": orientations, "component": component, "trusted_component": component, "stats": stats}
+    empty = {
+        "orientations": orientations,
+        "component": component,
+        "trusted_component": component,
+        "trusted_pairs": set(),
+        "stats": stats,
+    }
     if not summaries:
         return empty
     reasons = cat("reason")
@@ -198,12 +211,11 @@ def average_sequence(num_keys: int, summaries: list[dict[str, np.ndarray]], conf
     reliable = (agreeing > 0) & (2 * agreeing >= degree)
     keep = agree & reliable[edges[:, 0]] & reliable[edges[:, 1]]
     orientations, component = _solve(num_keys, edges[keep], R[keep], config)
-    trusted = keep & np.array([r in TRUSTED for r in reasons[usable]], dtype=bool)
+    is_trusted = np.array([r in TRUSTED for r in reasons[usable]], dtype=bool)
     trusted_component = np.full(num_keys, -1)
-    if trusted.any():
-        t_edges = edges[trusted]
-        adjacency = coo_matrix((np.ones(len(t_edges)), (t_edges[:, 0], t_edges[:, 1])), shape=(num_keys, num_keys))
-        labels = connected_components(adjacency, directed=False)[1]
+    if (keep & is_trusted).any():
+        t_edges = edges[keep & is_trusted]
+        labels = _components(num_keys, t_edges)[1]
         touched = np.bincount(t_edges.ravel(), minlength=num_keys) > 0
         trusted_component[touched] = labels[touched]
     placed = component >= 0
@@ -216,15 +228,17 @@ def average_sequence(num_keys: int, summaries: list[dict[str, np.ndarray]], conf
         "orientations": orientations,
         "component": component,
         "trusted_component": trusted_component,
+        "trusted_pairs": {(int(i), int(j)) for i, j in edges[is_trusted]},
         "stats": stats,
     }
 
 
-def pair_rotation(averaged: dict[str, Any], i: int, j: int, trusted: bool = True) -> np.ndarray | None:
+def pair_rotation(averaged: dict[str, Any], i: int, j: int) -> np.ndarray | None:
     """The rotation ``R_ij`` (``X_j = R_ij @ X_i + t``) the averaged orientations give a pair, or None
-    when a frame is unplaced, the two lie in different components, or (``trusted`` False: a pair the
-    pairwise filter rejects) no chain of trusted pairs joins them."""
+    when a frame is unplaced, the two lie in different components, or (a pair the pairwise filter
+    rejects) no chain of trusted pairs joins them."""
     c, tc = averaged["component"], averaged["trusted_component"]
+    trusted = (i, j) in averaged["trusted_pairs"]
     if c[i] < 0 or c[i] != c[j] or (not trusted and (tc[i] < 0 or tc[i] != tc[j])):
         return None
     Ri, Rj = averaged["orientations"][i], averaged["orientations"][j]

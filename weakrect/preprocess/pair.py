@@ -129,9 +129,9 @@ def graph_pose(
         # no chain of trusted pairs joins the frames: the pair's own verdict stands (a trusted pair
         # whose frame the averaging left unplaced contradicts the rest)
         return None, view.reason or filters.GRAPH_INCONSISTENT
-    thr = config.pose.max_error_px
-    R = R_graph
-    fit = geometry.translation_given_rotation(view.points0, view.points1, K, R, thr, seed, t_init=view.t)
+    fit = geometry.translation_given_rotation(
+        view.points0, view.points1, K, R_graph, config.pose.max_error_px, seed, t_init=view.t
+    )
     if fit is None:
         return None, filters.TOO_FEW_INLIERS
     t, inliers = fit
@@ -139,12 +139,12 @@ def graph_pose(
     if view.has_pose and num_inliers < config.filter.min_graph_support * view.num_inliers:
         return None, filters.GRAPH_INCONSISTENT
     parallax = float(
-        np.median(geometry.rotation_removed_parallax_px(view.points0[inliers], view.points1[inliers], K, R))
+        np.median(geometry.rotation_removed_parallax_px(view.points0[inliers], view.points1[inliers], K, R_graph))
     )
     reason = filters.pose_rejection(view.num_matches, num_inliers, 0.0, parallax, config.filter)
     if reason:
         return None, reason
-    return PairPose(R, t, num_inliers, parallax, "graph"), None
+    return PairPose(R_graph, t, num_inliers, parallax, "graph"), None
 
 
 def warp(
