@@ -1,14 +1,37 @@
-"""Shared fixtures: exact synthetic scenes rendered once per session, and the 7-Scenes sample."""
+"""Shared fixtures: exact synthetic scenes rendered once per session, and the 7-Scenes sample; the
+quick settings the robustness tests run with, and a dataset's pairs as comparable tuples."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
 from weakrect import synthetic
+from weakrect.dataset import reader, shards
 from weakrect.io import groundtruth
+
+# small, quick runs on the small synthetic sequences, as a config and as preprocess flags
+FAST = {
+    "sampling": {"every": 1, "unit_size": 1},
+    "rectify": {"width": 160, "height": 128},
+    "filter": {"min_matches": 40, "min_inliers": 30},
+}
+FAST_ARGS = ["--every", "1", "--unit-size", "1", "--size", "160x128", "--min-matches", "40", "--min-inliers", "30"]
+FAST_ARGS += ["-q"]
+
+
+def pairs_of(dataset) -> list[tuple]:
+    """Every stored pair of a dataset as (frame0, frame1, image0 bytes, R bytes), in manifest order."""
+    out = []
+    for path, group in reader.iter_pair_refs(dataset):
+        with h5py.File(path, "r") as f:
+            p = shards.read_pair(f, group)
+        out.append((p["frame0"], p["frame1"], p["image0"].tobytes(), p["R"].tobytes()))
+    return out
+
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SEVEN_SCENES = SHARED_DATA / "7scenes-redkitchen" / "seq-01"

@@ -12,42 +12,22 @@ import sys
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import FAST, FAST_ARGS, pairs_of
 
 from weakrect.cli import main
-from weakrect.dataset import reader, shards
 from weakrect.errors import ConfigError, MatcherUnavailableError, OutputBusyError
+from weakrect.geometry import rotation_angle_deg
 from weakrect.io import frames, video
 from weakrect.preprocess import PreprocessConfig, driver, matching, output, preprocess
 
-FAST = {
-    "sampling": {"every": 1, "unit_size": 1},
-    "rectify": {"width": 160, "height": 128},
-    "filter": {"min_matches": 40, "min_inliers": 30},
-}
-FAST_ARGS = ["--every", "1", "--unit-size", "1", "--size", "160x128", "--min-matches", "40", "--min-inliers", "30"]
-FAST_ARGS += ["-q"]
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _fast():
     return PreprocessConfig.from_dict(FAST)
-
-
-def _pairs(dataset: Path) -> list[tuple]:
-    out = []
-    for path, group in reader.iter_pair_refs(dataset):
-        with h5py.File(path, "r") as f:
-            p = shards.read_pair(f, group)
-        out.append((p["frame0"], p["frame1"], p["image0"].tobytes(), p["R"].tobytes()))
-    return out
-
-
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -92,11 +72,11 @@ def test_exif_rotated_phone_sequence_is_paired_with_its_k(small_synthetic, tmp_p
     entry = manifest["sequences"][0]
     assert entry["image_size"] == [320, 240] and manifest["num_pairs"] >= 5
     poses = small_synthetic["poses"]
-    for f0, f1, _, R in _pairs(tmp_path / "ds"):
+    for f0, f1, _, R in pairs_of(tmp_path / "ds"):
         R = np.frombuffer(R).reshape(3, 3)
         i, j = (int(f.split("-")[1].split(".")[0]) for f in (f0, f1))
         R_gt = (np.linalg.inv(poses[j]) @ poses[i])[:3, :3]
-        assert _angle_deg(R @ R_gt.T) < 1.0
+        assert rotation_angle_deg(R @ R_gt.T) < 1.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -137,7 +117,7 @@ def test_video_fingerprint_sees_size_mtime_and_content(tmp_path):
 def test_another_video_at_the_same_path_is_not_taken_for_the_old_one(clip, small_synthetic, tmp_path):
     out = tmp_path / "ds"
     preprocess(clip, out, _fast())
-    first = _pairs(out)
+    first = pairs_of(out)
     # the same path, the same size of frames and number of them, other content (the frames reversed)
     images = [cv2.imread(str(p)) for p in sorted(small_synthetic["dir"].glob("*.color.png"))][::-1]
     _write_video(clip, images)
@@ -146,7 +126,7 @@ def test_another_video_at_the_same_path_is_not_taken_for_the_old_one(clip, small
     preprocess(clip, out, _fast(), overwrite=True)
     fresh = tmp_path / "fresh"
     preprocess(clip, fresh, _fast())
-    assert _pairs(out) == _pairs(fresh) != first  # the new video's pairs, none of the old one's
+    assert pairs_of(out) == pairs_of(fresh) != first  # the new video's pairs, none of the old one's
 
 
 def test_key_frame_cache_counts_every_frame_and_records_it(small_synthetic, tmp_path):
@@ -166,7 +146,7 @@ def test_rerun_of_a_finished_video_run_decodes_nothing(clip, tmp_path, monkeypat
     out = tmp_path / "ds"
     first = preprocess(clip, out, _fast())
     assert first["sequences"][0]["frames"] == 6
-    stored = _pairs(out)
+    stored = pairs_of(out)
     reads = []
     real = cv2.VideoCapture
 
@@ -187,7 +167,7 @@ def test_rerun_of_a_finished_video_run_decodes_nothing(clip, tmp_path, monkeypat
     assert sum(reads) <= 1  # at most the first frame, the input check before anything is written
     for key in ("frames", "key_frames", "candidate_pairs", "kept_pairs", "image_size"):
         assert second["sequences"][0][key] == first["sequences"][0][key]
-    assert _pairs(out) == stored  # every shard reused as it was
+    assert pairs_of(out) == stored  # every shard reused as it was
     # a damaged shard is redone, which needs the key frames: the video is decoded again
     victim = sorted((out / "shards").glob("*.h5"))[0]
     victim.write_bytes(b"garbage")

@@ -1,7 +1,7 @@
 """The Dask backend: the same units on a LocalCluster of two worker processes give a local run's result."""
 
 import pytest
-from test_robustness import FAST, pairs_of
+from conftest import FAST, pairs_of
 
 from weakrect.preprocess import PreprocessConfig, preprocess
 

@@ -11,40 +11,13 @@ import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import FAST, FAST_ARGS, pairs_of
 
 from weakrect.cli import main
 from weakrect.dataset import manifest as manifest_io
 from weakrect.dataset import reader, shards
 from weakrect.errors import ConfigError, InputError
 from weakrect.preprocess import PreprocessConfig, preprocess
-
-FAST = {
-    "sampling": {"every": 1, "unit_size": 1},
-    "rectify": {"width": 160, "height": 128},
-    "filter": {"min_matches": 40, "min_inliers": 30},
-}
-FAST_ARGS = [
-    "--every",
-    "1",
-    "--unit-size",
-    "1",
-    "--size",
-    "160x128",
-    "--min-matches",
-    "40",
-    "--min-inliers",
-    "30",
-    "-q",
-]
-
-
-def pairs_of(dataset):
-    out = []
-    for path, group in reader.iter_pair_refs(dataset):
-        with h5py.File(path, "r") as f:
-            p = shards.read_pair(f, group)
-        out.append((p["frame0"], p["frame1"], p["image0"].tobytes(), p["R"].tobytes()))
-    return out
 
 
 @pytest.fixture(scope="module")
