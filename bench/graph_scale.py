@@ -43,6 +43,7 @@ def band_summary(num_keys: int, k: int, seed: int = 0, noise_deg: float = 0.1, o
         "num_inliers": np.full(n, 400),
         "ambiguity_deg": np.zeros(n),
         "R": R,
+        "rivals": np.full((n, graph.MAX_RIVALS, 3, 3), np.nan),
     }
     return summary, truth.as_matrix()
 

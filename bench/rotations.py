@@ -3,6 +3,8 @@
 Inputs (rendered once into bench_out/rotations/, key frames only, run at --every 1, i.e. the key
 frames of --every 10 on the full sequence, --k 10):
 * `room` - the synthetic furnished room along handheld walks (seeds 0-2, 200 and 600 frames);
+* `bare` - a room without furniture (its walls, floor and ceiling textured planes) along handheld
+  walks (seeds 0-2, 200 and 600 frames): views of one wall alone are planar-ambiguous;
 * `wall` - a room without furniture along `wall_trajectory` (seeds 0-2, 300 and 600 frames): the
   camera walks towards and away from a wall, most views hold the wall alone (planar-ambiguous);
 * `7scenes` - the real redkitchen seq-01 (150 frames, defaults: --every 10).
@@ -31,13 +33,16 @@ from weakrect.io import groundtruth
 from weakrect.preprocess import PreprocessConfig, preprocess
 
 ROOT = Path(__file__).resolve().parents[1] / "bench_out" / "rotations"
+BARE = {"clear_path": (0.0, 0.0, 6.0, 7.0)}  # no furniture box anywhere in the 6 x 7 m room
 SEVEN_SCENES = Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen" / "seq-01"
 
 
-def render(name: str, frames: int, seed: int, trajectory: str) -> Path:
+def render(name: str, frames: int, seed: int, trajectory: str, scene_options: dict | None = None) -> Path:
     out = ROOT / name
     if not (out / ".done").is_file():
-        synthetic.render_sequence(out, num_frames=frames, seed=seed, every=10, trajectory=trajectory)
+        synthetic.render_sequence(
+            out, num_frames=frames, seed=seed, every=10, trajectory=trajectory, scene_options=scene_options
+        )
         (out / ".done").write_text("ok")
     return out
 
@@ -82,6 +87,8 @@ def main() -> int:
     for seed in seeds:
         for frames in (200, 600):
             inputs.append(("room", render(f"s{seed}_{frames}", frames, seed, "handheld"), 1, False))
+        for frames in (200, 600):
+            inputs.append(("bare", render(f"bare_s{seed}_{frames}", frames, seed, "handheld", BARE), 1, False))
         for frames in (300, 600):
             inputs.append(("wall", render(f"wall_s{seed}_{frames}", frames, seed, "wall"), 1, False))
     if (SEVEN_SCENES / "camera-intrinsics.txt").is_file():

@@ -123,12 +123,12 @@ def test_planar_scene_is_ambiguous_and_3d_scene_is_not():
     p0, p1 = project(plane), project(plane @ R.T + t)
     est = pose.estimate_pose(p0, p1, K, (640, 480), pose.PoseConfig())
     assert (
-        geometry.planar_ambiguity_deg(p0, p1, K, est.R, est.t, 1.0, 1.5) > 1.0
+        geometry.planar_ambiguity_deg(est.R, geometry.planar_rivals(p0, p1, K, est.R, est.t, 1.0, 1.5)) > 1.0
     )  # a rival pose as good as the true one
     box = rng.uniform([-1.5, -1, 1.5], [1.5, 1, 5], (400, 3))
     q0, q1 = project(box), project(box @ R.T + t)
     est = pose.estimate_pose(q0, q1, K, (640, 480), pose.PoseConfig())
-    assert geometry.planar_ambiguity_deg(q0, q1, K, est.R, est.t, 1.0, 1.5) == 0.0
+    assert geometry.planar_ambiguity_deg(est.R, geometry.planar_rivals(q0, q1, K, est.R, est.t, 1.0, 1.5)) == 0.0
 
 
 def test_key_frames_pairs_and_units():

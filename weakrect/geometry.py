@@ -219,7 +219,7 @@ def msac_cost(errors_px: np.ndarray, threshold_px: float) -> float:
     return float(np.square(np.minimum(errors_px, threshold_px)).sum())
 
 
-def planar_ambiguity_deg(
+def planar_rivals(
     points0: np.ndarray,
     points1: np.ndarray,
     K: np.ndarray,
@@ -227,25 +227,25 @@ def planar_ambiguity_deg(
     t: np.ndarray,
     threshold_px: float,
     rival_cost_ratio: float,
-) -> float:
-    """Largest rotation gap (deg) between R and a homography pose that explains the matches as well.
+) -> np.ndarray:
+    """Rotations (M, 3, 3) of the homography poses that explain the matches about as well as (R, t).
 
     On a planar scene the essential matrix has a competing solution. The inliers' homography is
     decomposed; each of its poses whose MSAC cost is at most ``rival_cost_ratio`` times that of
-    (R, t) is a rival, and the largest rotation gap to a rival is returned (0 when the data rule
-    every rival out, as off-plane structure does).
+    (R, t) is a rival (none when the data rule every rival out, as off-plane structure does).
     """
     poses = homography_poses(points0, points1, K, 2.0 * threshold_px)
     if not poses:
-        return 0.0
+        return np.zeros((0, 3, 3))
     reference = msac_cost(sampson_error_px(points0, points1, K, R, t), threshold_px)
     limit = rival_cost_ratio * reference + 1e-9 * len(points0)
-    gaps = [
-        rotation_angle_deg(Rh @ R.T)
-        for Rh, th in poses
-        if msac_cost(sampson_error_px(points0, points1, K, Rh, th), threshold_px) <= limit
-    ]
-    return max(gaps, default=0.0)
+    rivals = [Rh for Rh, th in poses if msac_cost(sampson_error_px(points0, points1, K, Rh, th), threshold_px) <= limit]
+    return np.array(rivals, np.float64).reshape(-1, 3, 3)
+
+
+def planar_ambiguity_deg(R: np.ndarray, rivals: np.ndarray) -> float:
+    """Largest rotation gap (deg) between R and its planar rivals (``planar_rivals``); 0 without one."""
+    return max((rotation_angle_deg(Rh @ R.T) for Rh in rivals), default=0.0)
 
 
 def relative_pose(T_wi: np.ndarray, T_wj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

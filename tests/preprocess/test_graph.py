@@ -92,6 +92,7 @@ def test_components_are_averaged_apart_and_never_mixed():
         "num_inliers": np.full(len(pairs), 400),
         "ambiguity_deg": np.zeros(len(pairs)),
         "R": np.array([truth[j] @ truth[i].T for i, j in pairs]),
+        "rivals": np.full((len(pairs), graph.MAX_RIVALS, 3, 3), np.nan),
     }
     averaged = graph.average_sequence(12, [summary], cfg)
     assert averaged["stats"]["components"] == 2 and averaged["stats"]["frames"] == 12
@@ -112,10 +113,85 @@ def test_unusable_edges_do_not_place_a_frame():
         "num_inliers": np.full(3, 400),
         "ambiguity_deg": np.zeros(3),
         "R": np.array([truth[j] @ truth[i].T for i, j in pairs]),
+        "rivals": np.full((3, graph.MAX_RIVALS, 3, 3), np.nan),
     }
     averaged = graph.average_sequence(4, [summary], PreprocessConfig())
     assert graph.pair_rotation(averaged, 2, 3) is None
     assert graph.pair_rotation(averaged, 0, 2) is not None
+
+
+def _planar_summary(truth, k, anchors, rival_of):
+    """A band graph whose pairs in ``anchors`` are trusted and exact; every other pair is planar-
+    ambiguous, its pose the rival ``rival_of(i, j)`` and the true rotation among its rivals."""
+    pairs, reasons, rotations, rivals = [], [], [], []
+    for i in range(len(truth)):
+        for j in range(i + 1, min(i + k + 1, len(truth))):
+            true = truth[j] @ truth[i].T
+            pad = np.full((graph.MAX_RIVALS, 3, 3), np.nan)
+            if (i, j) in anchors:
+                reasons.append("")
+                rotations.append(true)
+            else:
+                reasons.append(filters.DEGENERATE)
+                rotations.append(rival_of(i, j))
+                pad[0] = true
+            pairs.append((i, j))
+            rivals.append(pad)
+    return {
+        "pairs": np.array(pairs),
+        "reason": np.array(reasons),
+        "num_matches": np.full(len(pairs), 500),
+        "num_inliers": np.full(len(pairs), 400),
+        "ambiguity_deg": np.array([0.0 if r == "" else 1.5 for r in reasons]),
+        "R": np.array(rotations),
+        "rivals": np.array(rivals),
+    }
+
+
+def _pair_error(averaged, truth, i, j):
+    R = graph.pair_rotation(averaged, i, j)
+    return geometry.rotation_angle_deg(R @ (truth[j] @ truth[i].T).T)
+
+
+def test_consistent_planar_rivals_do_not_vote():
+    # a stretch of wall-only views: each ambiguous pose is the rival the plane allows, a rotation
+    # growing with the sideways translation, so the rivals compose around every cycle as the true
+    # rotations do and outnumber the trusted poses 5 to 1. The orientations follow the trusted
+    # poses, and each ambiguous pair picks its true rotation from its rivals.
+    rng = np.random.default_rng(4)
+    n, k = 14, 6
+    truth = _walk(n, rng)
+    drift = [geometry.so3_exp(np.array([0.0, 0.004 * i, 0.0])) for i in range(n)]  # 0.23 deg a frame
+    anchors = {(i, i + 1) for i in range(n - 1)}
+    summary = _planar_summary(truth, k, anchors, lambda i, j: drift[j] @ truth[j] @ (drift[i] @ truth[i]).T)
+    averaged = graph.average_sequence(n, [summary], PreprocessConfig())
+    stats = averaged["stats"]
+    assert stats["anchor_edges"] == n - 1 and stats["frames"] == n and stats["rivals_chosen"] > 40
+    for i, j in [(0, 6), (3, 9), (7, 13)]:  # ambiguous pairs, their rival 1.4 deg off
+        assert _pair_error(averaged, truth, i, j) < 1e-3
+
+
+def test_a_frame_seen_only_by_ambiguous_pairs_is_placed_where_their_candidates_agree():
+    # frame 7 has no trusted pair; each of its pairs' poses is a rival that depends on where the
+    # partner stands, so the neighbours' rivals disagree while their true rotations agree
+    rng = np.random.default_rng(6)
+    n, k = 14, 6
+    truth = _walk(n, rng)
+    anchors = {(i, j) for i in range(n) for j in range(i + 1, min(i + k + 1, n)) if 7 not in (i, j)}
+
+    def rival(i, j):
+        return geometry.so3_exp(np.array([0.0, 0.006 * (j - i), 0.002 * i])) @ truth[j] @ truth[i].T
+
+    summary = _planar_summary(truth, k, anchors, rival)
+    averaged = graph.average_sequence(n, [summary], PreprocessConfig())
+    assert averaged["stats"]["frames"] == n and averaged["stats"]["components"] == 1
+    for i in (1, 4, 6, 8, 13):
+        assert _pair_error(averaged, truth, min(i, 7), max(i, 7)) < 1e-3
+    # without the true rotation among its rivals the frame stays unplaced: no consensus
+    for row in np.flatnonzero((summary["pairs"] == 7).any(axis=1)):
+        summary["rivals"][row, 0] = np.nan
+    averaged = graph.average_sequence(n, [summary], PreprocessConfig())
+    assert averaged["stats"]["frames"] == n - 1 and graph.pair_rotation(averaged, 6, 7) is None
 
 
 def _scene_points(rng, n=600, planar=False):
@@ -173,8 +249,9 @@ def test_graph_pose_keeps_a_consistent_pair_and_rejects_a_contradiction():
     assert np.allclose(pose.R, near) and pose.num_inliers >= 0.9 * view.num_inliers
     far = geometry.so3_exp(np.array([0.0, np.deg2rad(3.0), 0.0])) @ R
     assert graph_pose(view, far, K, cfg) == (None, filters.GRAPH_INCONSISTENT)
-    # an unplaced frame: the pair's own verdict stands, or the graph's when it had none
-    assert graph_pose(view, None, K, cfg) == (None, filters.GRAPH_INCONSISTENT)
+    # frames the graph does not join: the pair's own verdict and pose stand
+    pose, reason = graph_pose(view, None, K, cfg)
+    assert reason is None and pose.source == "pairwise" and np.array_equal(pose.R, view.R)
     failed = TwoView(len(p0), p0, p1, reason=filters.ESTIMATION_FAILED)
     assert graph_pose(failed, None, K, cfg) == (None, filters.ESTIMATION_FAILED)
     # a pair whose own estimate failed is rectified from a good graph rotation
@@ -226,18 +303,22 @@ def _config(rotations, **sampling):
 def test_graph_run_recovers_planar_pairs(wall_walk, tmp_path):
     pairwise = preprocess(wall_walk, tmp_path / "pairwise", _config("pairwise"))
     both = preprocess(wall_walk, tmp_path / "graph", _config("graph"))
-    # measured (seed 1): pairwise keeps 72 of 245 (168 planar-ambiguous), mean 0.072 deg; the graph
-    # keeps 117 at mean 0.076, median 0.029
+    # measured (seed 1): pairwise keeps 72 of 245 (168 planar-ambiguous), mean 0.072 deg, worst 1.0;
+    # the graph keeps 153, every pair the crop and aspect checks accept, mean 0.013, worst 0.051
     assert pairwise["totals"]["rejected"]["degenerate"] >= 100
-    assert both["num_pairs"] >= 1.3 * pairwise["num_pairs"]
+    assert both["num_pairs"] >= 1.8 * pairwise["num_pairs"]
+    rejected = both["totals"]["rejected"]
+    crop_ok = both["totals"]["candidate_pairs"] - rejected["crop_too_small"] - rejected["aspect_distorted"]
+    assert both["num_pairs"] >= 0.9 * crop_ok
     errors, sources = _residuals(wall_walk, tmp_path / "graph")
     assert set(sources) == {"graph"}
-    assert errors.mean() < 0.1 and np.median(errors) < 0.05
     base, base_sources = _residuals(wall_walk, tmp_path / "pairwise")
     assert set(base_sources) == {"pairwise"}
+    assert errors.mean() < 0.03 and errors.max() < 0.15 and errors.mean() < 0.5 * base.mean()
     assert both["config"]["pose"]["rotations"] == "graph"
     [seq] = both["sequences"]
-    assert seq["graph"]["frames"] >= 0.8 * seq["key_frames"] and seq["graph"]["components"] == 1
+    assert seq["graph"]["frames"] == seq["key_frames"] and seq["graph"]["components"] == 1
+    assert seq["graph"]["rivals_chosen"] > 50  # the planar pairs whose own pose was the wrong one
 
 
 def test_graph_rotations_refine_a_furnished_room(synthetic_keys, tmp_path):

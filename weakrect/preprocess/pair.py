@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -25,7 +25,9 @@ class TwoView:
 
     ``points0``/``points1``: (N, 2) float64 undistorted pixels of the matches (source frames, OpenCV
     convention); ``R``, ``t``: ``X1 = R @ X0 + t`` with t a unit vector (None when estimation
-    failed); ``reason``: why the pairwise filter rejects the pair (None when it keeps it).
+    failed); ``reason``: why the pairwise filter rejects the pair (None when it keeps it);
+    ``rivals``: (M, 3, 3) the rotations of the planar poses that explain the inliers about as well
+    (``geometry.planar_rivals``), of which ``ambiguity_deg`` is the largest gap to R.
     """
 
     num_matches: int
@@ -37,6 +39,7 @@ class TwoView:
     ambiguity_deg: float = 0.0
     parallax_px: float = 0.0
     reason: str | None = None
+    rivals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
 
     @property
     def has_pose(self) -> bool:
@@ -92,9 +95,10 @@ def two_view(
     view.parallax_px = (
         float(np.median(geometry.rotation_removed_parallax_px(p0[inl], p1[inl], K, pose.R))) if inl.any() else 0.0
     )
-    view.ambiguity_deg = geometry.planar_ambiguity_deg(
+    view.rivals = geometry.planar_rivals(
         p0[inl], p1[inl], K, pose.R, pose.t, config.pose.max_error_px, config.filter.rival_cost_ratio
     )
+    view.ambiguity_deg = geometry.planar_ambiguity_deg(pose.R, view.rivals)
     timings["pose"] += time.perf_counter() - t0
     view.reason = filters.pose_rejection(
         view.num_matches, view.num_inliers, view.ambiguity_deg, view.parallax_px, config.filter
@@ -118,6 +122,9 @@ def graph_pose(
 ) -> tuple[PairPose | None, str | None]:
     """The pair's pose with its rotation from the sequence graph, or the reason it is rejected.
 
+    Without a graph rotation (``R_graph`` None: the graph does not join its frames) the pairwise
+    verdict stands: the pair's own pose when the pairwise filter keeps it.
+
     The translation is re-estimated with the graph rotation fixed; a pair whose matches support it
     with fewer than ``filter.min_graph_support`` of its own pose's inliers contradicts the graph
     (``graph_inconsistent``). The inlier and parallax checks apply to that pose; the
@@ -126,9 +133,9 @@ def graph_pose(
     if view.reason in (filters.CORRUPT_FRAME, filters.TOO_FEW_MATCHES):
         return None, view.reason
     if R_graph is None:
-        # no chain of trusted pairs joins the frames: the pair's own verdict stands (a trusted pair
-        # whose frame the averaging left unplaced contradicts the rest)
-        return None, view.reason or filters.GRAPH_INCONSISTENT
+        # the graph does not join the two frames (one is unplaced, or they lie in different
+        # components): nothing contradicts the pair, so its own verdict and pose stand
+        return pairwise_pose(view), view.reason
     fit = geometry.translation_given_rotation(
         view.points0, view.points1, K, R_graph, config.pose.max_error_px, seed, t_init=view.t
     )

@@ -20,16 +20,21 @@ class PoseConfig:
     SECTION: ClassVar[str] = "pose"
 
     rotations: str = setting(
-        "pairwise",
-        "Each pair's rotation from its own two-view estimate (pairwise) or from the sequence's robustly "
-        "averaged orientations (graph: planar-ambiguous pairs recovered where trusted pairs join their "
-        "frames; see docs/preprocess.md for where each measures better).",
+        "graph",
+        "Each pair's rotation from the sequence's robustly averaged orientations (graph: planar-ambiguous "
+        "pairs recovered, the graph picking between each pair's pose and its planar rivals) or from its own "
+        "two-view estimate alone (pairwise); docs/preprocess.md has both measured.",
         choices=("pairwise", "graph"),
     )
     # COLMAP's 5 deg suits wide-baseline SfM; the two-view rotations here are good to a few
     # hundredths of a degree and their planar rivals 0.5-4 deg off, which 5 deg would average in
     graph_sigma_deg: float = setting(
         0.5, "--rotations graph: scale of the robust (Geman-McClure) weights of the averaging, deg."
+    )
+    graph_anchor_deg: float = setting(
+        0.1,
+        "--rotations graph: trusted pairs whose planar rivals all lie within this of their rotation anchor "
+        "the orientations; every other pair picks its pose or a rival by the graph, deg.",
     )
 
     max_error_px: float = setting(1.0, "RANSAC inlier threshold on the Sampson error, px.")
@@ -49,6 +54,7 @@ class PoseConfig:
     def validate(self) -> None:
         check(self, "max_error_px", self.max_error_px > 0, "must be > 0")
         check(self, "graph_sigma_deg", self.graph_sigma_deg > 0, "must be > 0")
+        check(self, "graph_anchor_deg", self.graph_anchor_deg >= 0, "must be >= 0")
         check(
             self,
             "min_num_trials",
