@@ -3,8 +3,9 @@
 Inputs: 640x480 synthetic handheld sequences (default 200 and 600 frames), --every 10 --k 10.
 Prints candidate pairs per second, time per stage and peak memory for both, the accuracy of both
 on the exact ground truth, and a table of every input side by side with weakrect's speed-up over
-both naive variants. A `--rotations graph` run on the first input prints the averaging's share of
-its run time, and the averaging alone is timed on a synthetic band graph (`--graph-keys`).
+both naive variants. weakrect runs with its defaults (`--rotations graph`), each run printing the
+averaging's share of its time; a `--rotations pairwise` run on the first input is shown beside it,
+and the averaging alone is timed on a synthetic band graph (`--graph-keys`).
 `--long 2000` also measures peak memory on a long sequence (rendered at key frames only, which is
 all the pipeline reads at --every 10).
 """
@@ -127,9 +128,7 @@ def naive(raw: Path, out: Path, every: int, k: int, threads: int, limit: int = 0
     }
 
 
-def weakrect_run(
-    raw: Path, out: Path, jobs: int, every: int, matcher: str = "auto", rotations: str = "pairwise"
-) -> dict:
+def weakrect_run(raw: Path, out: Path, jobs: int, every: int, matcher: str = "auto", rotations: str = "graph") -> dict:
     """Run `weakrect preprocess` in a child process (its own peak memory) and read back its timings.
 
     The output is cleared first: a finished dataset of the same configuration would be reused.
@@ -217,6 +216,13 @@ def table(rows: list[dict]) -> None:
     print()
 
 
+def graph_share(run: dict) -> None:
+    print(
+        f"{'':<22} graph stage (averaging, main process): {run['graph_s']:.2f} s of {run['wall_s']:.1f} s wall "
+        f"({run['graph_s'] / run['wall_s']:.1%})"
+    )
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, nargs="+", default=[200, 600], help="inputs' lengths, side by side")
@@ -234,7 +240,7 @@ def main() -> int:
         "pair does not depend on the input's length)",
     )
     ap.add_argument("--repeat", type=int, default=3, help="weakrect runs; the median one is reported")
-    ap.add_argument("--skip-graph", action="store_true", help="no --rotations graph run")
+    ap.add_argument("--skip-pairwise", action="store_true", help="no --rotations pairwise run")
     ap.add_argument(
         "--graph-keys", type=int, default=10000, help="key frames of the synthetic graph to average (0: skip)"
     )
@@ -254,6 +260,7 @@ def main() -> int:
         )
         ours = runs[len(runs) // 2]
         show(f"weakrect --jobs {args.jobs}", ours)
+        graph_share(ours)
         if len(runs) > 1:
             rates = ", ".join(f"{r['pairs_per_s']:.1f}" for r in runs)
             print(f"{'':<22} {len(runs)} runs: {rates} pairs/s (median shown)")
@@ -269,14 +276,10 @@ def main() -> int:
                 row["naive"][threads] = base
         rows.append(row)
     table(rows)
-    if not args.skip_graph:
+    if not args.skip_pairwise:
         first = rows[0]
-        g = weakrect_run(first["raw"], ROOT / "weakrect_graph", args.jobs, 1, rotations="graph")
-        show(f"--rotations graph {first['frames']}", g)
-        print(
-            f"{'':<22} graph stage (averaging, main process): {g['graph_s']:.2f} s of {g['wall_s']:.1f} s wall "
-            f"({g['graph_s'] / g['wall_s']:.1%})"
-        )
+        pw = weakrect_run(first["raw"], ROOT / "weakrect_pairwise", args.jobs, 1, rotations="pairwise")
+        show(f"--rotations pairwise {first['frames']}", pw)
     if args.graph_keys:
         from graph_scale import time_averaging  # bench/ is this script's folder, first on sys.path
 
