@@ -177,18 +177,15 @@ def _solve(num_keys: int, edges: np.ndarray, R: np.ndarray, config: PreprocessCo
     return orientations, component
 
 
-def _residuals_deg(orientations: np.ndarray, edges: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Angle (deg) between each edge's rotation and the one the orientations give (NaN: unplaced)."""
-    Ri, Rj = orientations[edges[:, 0]], orientations[edges[:, 1]]
-    D = np.einsum("nij,nkj,nkl->nil", Rj, Ri, np.transpose(R, (0, 2, 1)))  # Rj Ri^T R^T
-    cos = np.clip((np.trace(D, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    return np.degrees(np.arccos(cos))
-
-
 def _angles_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Angle (deg) of ``A @ B^T`` for stacks of rotations (NaN where either is NaN)."""
     cos = (np.einsum("...ij,...ij->...", A, B) - 1.0) / 2.0
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def _predicted(orientations: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """The rotation ``R_j R_i^T`` the orientations give each edge (i, j) (NaN where unplaced)."""
+    return np.einsum("nij,nkj->nik", orientations[edges[:, 1]], orientations[edges[:, 0]])
 
 
 def _candidates(summaries: list[dict[str, np.ndarray]]) -> np.ndarray:
@@ -201,8 +198,7 @@ def _candidates(summaries: list[dict[str, np.ndarray]]) -> np.ndarray:
 def _pick(orientations: np.ndarray, edges: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each edge's candidate nearest to the rotation the orientations give it: (E,) index, (E,)
     angle in deg (NaN where a frame is unplaced)."""
-    predicted = np.einsum("nij,nkj->nik", orientations[edges[:, 1]], orientations[edges[:, 0]])  # Rj Ri^T
-    gaps = _angles_deg(candidates, predicted[:, None])
+    gaps = _angles_deg(candidates, _predicted(orientations, edges)[:, None])
     gaps = np.where(np.isnan(gaps), np.inf, gaps)
     best = np.argmin(gaps, axis=1)
     gap = gaps[np.arange(len(edges)), best]
@@ -290,27 +286,24 @@ def average_sequence(num_keys: int, summaries: list[dict[str, np.ndarray]], conf
     if not anchor.any():
         return result
     orientations, component, kept = _two_passes(num_keys, edges[anchor], candidates[anchor, 0], config)
-    if anchor.all():  # nothing ambiguous to settle: the anchors' average is the answer
-        placed = component >= 0
-        stats.update(agreeing_edges=int(kept.sum()), frames=int(placed.sum()), components=len(set(component[placed])))
-        return {"orientations": orientations, "component": component, "stats": stats}
-    # every unplaced frame a component of its own, at the identity, until consensus joins it
-    unplaced = np.flatnonzero(component < 0)
-    orientations[unplaced] = np.eye(3)
-    component[unplaced] = num_keys + np.arange(len(unplaced))
-    while _merge_by_consensus(orientations, component, edges, candidates, config.pose.graph_sigma_deg):
-        pass
-    alone = np.bincount(component, minlength=2 * num_keys + 1)[component] < 2
-    component[alone] = -1
-    orientations[alone] = np.nan
-    inside = (component[edges[:, 0]] >= 0) & (component[edges[:, 0]] == component[edges[:, 1]])
-    choice, gap = _pick(orientations, edges[inside], candidates[inside])
-    close = gap <= CONSISTENT_SIGMAS * config.pose.graph_sigma_deg
-    chosen = candidates[inside][np.arange(int(inside.sum())), choice]
-    orientations, component, kept = _two_passes(num_keys, edges[inside][close], chosen[close], config)
+    if not anchor.all():  # ambiguous edges to settle (otherwise the anchors' average is the answer)
+        # every unplaced frame a component of its own, at the identity, until consensus joins it
+        unplaced = np.flatnonzero(component < 0)
+        orientations[unplaced] = np.eye(3)
+        component[unplaced] = num_keys + np.arange(len(unplaced))
+        while _merge_by_consensus(orientations, component, edges, candidates, config.pose.graph_sigma_deg):
+            pass
+        alone = np.bincount(component, minlength=2 * num_keys + 1)[component] < 2
+        component[alone] = -1
+        orientations[alone] = np.nan
+        inside = (component[edges[:, 0]] >= 0) & (component[edges[:, 0]] == component[edges[:, 1]])
+        choice, gap = _pick(orientations, edges[inside], candidates[inside])
+        close = gap <= CONSISTENT_SIGMAS * config.pose.graph_sigma_deg
+        chosen = candidates[inside][np.arange(int(inside.sum())), choice]
+        orientations, component, kept = _two_passes(num_keys, edges[inside][close], chosen[close], config)
+        stats["rivals_chosen"] = int(((choice > 0) & close).sum())
     placed = component >= 0
     stats.update(
-        rivals_chosen=int(((choice > 0) & close).sum()),
         agreeing_edges=int(kept.sum()),
         frames=int(placed.sum()),
         components=len(set(component[placed].tolist())),
@@ -323,7 +316,7 @@ def _two_passes(num_keys: int, edges: np.ndarray, R: np.ndarray, config: Preproc
     between frames most of whose edges agree. Returns orientations, components and the (E,) mask of
     the agreeing edges."""
     first, _ = _solve(num_keys, edges, R, config)
-    agree = _residuals_deg(first, edges, R) <= CONSISTENT_SIGMAS * config.pose.graph_sigma_deg
+    agree = _angles_deg(R, _predicted(first, edges)) <= CONSISTENT_SIGMAS * config.pose.graph_sigma_deg
     degree = np.bincount(edges.ravel(), minlength=num_keys)
     agreeing = np.bincount(edges[agree].ravel(), minlength=num_keys)
     reliable = (agreeing > 0) & (2 * agreeing >= degree)
