@@ -6,10 +6,18 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
+import numpy as np
 import pytest
+import torch
+from click.testing import CliRunner
 
+from weakrect.cli import main
 from weakrect.errors import ConfigError
+from weakrect.train.data import PairDataset, normalize, resize
+from weakrect.train.evaluate import motion_agreement
 from weakrect.train.experiment import ExperimentSettings, run_comparison
+from weakrect.train.networks import PoseResNet
+from weakrect.train.trainer import load_checkpoint
 
 TINY = ExperimentSettings(
     seeds=(0,),
@@ -58,6 +66,14 @@ def test_a_rerun_keeps_the_finished_runs(experiment):
     stamps = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/model.pt")}
     again = run_comparison(out, TINY)
     assert again["runs"] == results["runs"]
+    # runs finished before the motion figures existed get them on a rerun, without training again
+    stored = json.loads((out / "results.json").read_text())
+    for run in stored["runs"]:
+        del run["motion"]
+    (out / "results.json").write_text(json.dumps(stored))
+    again = run_comparison(out, TINY)
+    assert again["runs"] == results["runs"]
+    assert {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/model.pt")} == stamps
     # another choice of arms with the same training settings reuses their runs too
     fewer = run_comparison(out, replace(TINY, arms=("rectified",)))
     assert fewer["runs"] == [r for r in results["runs"] if r["arm"] == "rectified"]
@@ -67,3 +83,59 @@ def test_a_rerun_keeps_the_finished_runs(experiment):
 def test_unknown_arms_are_refused(tmp_path):
     with pytest.raises(ConfigError, match="unknown arm"):
         run_comparison(tmp_path, ExperimentSettings(arms=("raw", "sideways")))
+
+
+def _euler_of(R: np.ndarray) -> np.ndarray:
+    """(rx, ry, rz) with ``Rx @ Ry @ Rz == R`` (the inverse of the trainer's euler2mat)."""
+    return np.array([np.arctan2(-R[1, 2], R[2, 2]), np.arcsin(np.clip(R[0, 2], -1, 1)), np.arctan2(-R[0, 1], R[0, 0])])
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_motion_agreement_scores_the_pose_network_against_the_pairs(experiment, monkeypatch, sign):
+    """A pose network that outputs each raw pair's own rotation (and its translation, scaled, or
+    reversed) scores gain 1 and agreement 1 (or 0); the trained runs are scored on their pairs."""
+    out, results = experiment
+    dataset = out / "data" / "raw"
+    run = next(r for r in results["runs"] if r["arm"] == "raw")
+    for r in results["runs"]:
+        assert r["motion"]["num_pairs"] > 0 and set(r["motion"]["pose_rotation"]) == {"x", "y", "z"}
+        assert ("arn_rotation" in r["motion"]) == (r["arm"] == "raw-arn")
+
+    ckpt = load_checkpoint(out / "runs" / f"raw-seed{run['seed']}" / "model.pt")
+    size = tuple(ckpt["size"])
+    oracle = {}
+    pairs = PairDataset([dataset], size=size)
+    for i in range(len(pairs)):
+        p = pairs.read(i)
+        images, _ = resize([np.asarray(p[k], np.float32) / 255.0 for k in ("image0", "image1")], p["K"], *size)
+        key = b"".join(normalize(torch.from_numpy(im.transpose(2, 0, 1))).numpy().tobytes() for im in images)
+        oracle[key] = np.concatenate([sign * 0.3 * np.asarray(p["t"]), _euler_of(np.asarray(p["R"]))])
+    pairs.close()
+
+    def forward(self, img0, img1):
+        rows = [oracle[a.numpy().tobytes() + b.numpy().tobytes()] for a, b in zip(img0, img1)]
+        return torch.tensor(np.stack(rows), dtype=torch.float32)
+
+    monkeypatch.setattr(PoseResNet, "forward", forward)
+    scored = motion_agreement(out / "runs" / "raw-seed0", dataset)
+    assert scored["num_pairs"] == len(oracle)
+    yaw = scored["pose_rotation"]["y"]
+    assert yaw["target_deg"] > 1.0 and yaw["gain"] == pytest.approx(1.0, abs=1e-4) and yaw["corr"] > 0.999
+    assert yaw["predicted_deg"] == pytest.approx(yaw["target_deg"], rel=1e-4)
+    assert scored["translation"]["agree"] == (1.0 if sign > 0 else 0.0)
+    assert scored["translation"]["mean_cos"] == pytest.approx(sign, abs=1e-5)
+
+
+def test_the_command_passes_set_to_every_arm_and_refuses_unknown_settings(tmp_path, monkeypatch):
+    seen = {}
+
+    def fake(out, settings, *args, **kwargs):
+        seen["extra"] = settings.extra
+        raise KeyboardInterrupt  # stop before any work; the command keeps what was done
+
+    monkeypatch.setattr("weakrect.train.experiment.run_comparison", fake)
+    runner = CliRunner()
+    result = runner.invoke(main, ["experiment", str(tmp_path / "out"), "--set", "loss.num_scales=4"])
+    assert seen["extra"] == {"loss": {"num_scales": 4}}, result.output
+    bad = runner.invoke(main, ["experiment", str(tmp_path / "out"), "--set", "loss.nope=1"])
+    assert bad.exit_code == 2 and "[loss] has no setting 'nope'" in bad.output

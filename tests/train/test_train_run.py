@@ -9,6 +9,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from weakrect.cli import main
 from weakrect.cli.train import eval_command, train_command
 from weakrect.errors import ConfigError, InputError
 from weakrect.train.evaluate import METRICS, evaluate
@@ -213,6 +214,17 @@ def test_train_and_eval_commands(synth, trained, tmp_path):
     scores = json.loads(out.read_text())
     assert set(METRICS) <= set(scores) and set(METRICS) <= set(scores["constant_depth"]) and scores["step"] == 36
     assert "abs_rel" in result.output
+    # --pairs adds the pose network's motion on the run's own pairs
+    result = runner.invoke(
+        eval_command,
+        [str(trained[0]), str(synth["frames"]), "--out", str(out), "--stride", "9", "--pairs", str(synth["dataset"])],
+    )
+    assert result.exit_code == 0, result.output
+    motion = json.loads(out.read_text())["motion"]
+    assert motion["num_pairs"] == synth["num_pairs"] and 0 <= motion["translation"]["agree"] <= 1
+    assert "predicted translation within 90 deg" in result.output and "yaw" not in motion["pose_rotation"]
+    bad = runner.invoke(main, ["eval", str(trained[0]), str(synth["frames"]), "--pairs", str(tmp_path)])
+    assert bad.exit_code == 2 and "is not a weakrect dataset" in bad.output, bad.output
     help_text = runner.invoke(train_command, ["--help"], terminal_width=240).output
     for shown in (
         "[data.batch_size; default: 8]",

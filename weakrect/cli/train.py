@@ -10,7 +10,7 @@ from typing import Any
 
 import click
 
-from ..config import to_toml
+from ..config import parse_overrides, to_toml
 from ..dataset.manifest import MANIFEST
 from ..errors import InputError
 from ..train.config import PRECISIONS, TrainConfig, recipe_for, recipes, resolve_train_config
@@ -187,11 +187,20 @@ def print_train_summary(result: Any) -> None:
 @click.option(
     "--device", type=click.Choice(["cpu", "cuda"]), default=None, show_default="cuda when available, else cpu"
 )
+@click.option(
+    "--pairs",
+    type=_DIR,
+    multiple=True,
+    help="Also score the pose network (and the ARN) on these datasets' pairs, typically the run's own: "
+    "rotation gain per camera axis and translation agreement against the pairs' estimated poses.",
+)
 def eval_command(run_or_checkpoint: str, frames: str, out: str | None, **options: Any) -> None:
     """Depth accuracy (median-scaled, as SC-Depth) of a run on FRAMES with ground-truth depth."""
     from ..train.evaluate import METRICS, evaluate
 
-    result = evaluate(run_or_checkpoint, frames, out, **options)
+    pairs = list(options.pop("pairs")) or None
+    _check_datasets(tuple(pairs or ()))
+    result = evaluate(run_or_checkpoint, frames, out, pairs=pairs, **options)
     base = result["constant_depth"]
     ui.echo(
         f"{result['num_images']} images, checkpoint {result['checkpoint']} (step {result['step']}), "
@@ -201,8 +210,26 @@ def eval_command(run_or_checkpoint: str, frames: str, out: str | None, **options
     ui.add_row(t, ["model", *(f"{result[k]:.4f}" for k in METRICS)], style="bold")
     ui.add_row(t, ["constant", *(f"{base[k]:.4f}" for k in METRICS)])
     ui.print_table(t)
+    if "motion" in result:
+        _print_motion(result["motion"])
     if out is not None:
         ui.echo(f"written to {out}")
+
+
+def _print_motion(motion: dict[str, Any]) -> None:
+    """The motion agreement of ``evaluate(..., pairs=...)`` as a table: per network and camera axis."""
+    moved = motion["translation"]
+    ui.echo(
+        f"motion on {motion['num_pairs']} stored pairs: predicted translation within 90 deg of the pair's in "
+        f"{moved['agree']:.0%} (mean cosine {moved['mean_cos']:+.2f})"
+    )
+    t = ui.table(["network", "axis", "pair turns (deg)", "predicted (deg)", "gain", "corr"])
+    for name, key in (("pose", "pose_rotation"), ("ARN", "arn_rotation")):
+        for axis, f in motion.get(key, {}).items():
+            gain = "-" if f["gain"] is None else f"{f['gain']:.2f}"
+            corr = "-" if f["corr"] is None else f"{f['corr']:.2f}"
+            ui.add_row(t, [name, axis, f"{f['target_deg']:.2f}", f"{f['predicted_deg']:.2f}", gain, corr])
+    ui.print_table(t)
 
 
 def _ints(value: str) -> tuple[int, ...]:
@@ -218,7 +245,9 @@ def _ints(value: str) -> tuple[int, ...]:
     groups={
         **dict.fromkeys(("arms", "seeds"), "Arms"),
         **dict.fromkeys(("frames_root", "eval_frames"), "Data"),
-        **dict.fromkeys(("steps", "batch_size", "width", "height", "eval_every", "pretrained"), "Training"),
+        **dict.fromkeys(
+            ("steps", "batch_size", "width", "height", "eval_every", "pretrained", "set_values"), "Training"
+        ),
         **dict.fromkeys(("threads", "num_workers", "precision"), "Runtime"),
     },
 )
@@ -259,6 +288,13 @@ def _ints(value: str) -> tuple[int, ...]:
 @click.option("--num-workers", type=click.IntRange(min=0), default=1, show_default=True)
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True)
 @click.option("--pretrained", default="auto", show_default=True, metavar="auto|imagenet|none|FILE")
+@click.option(
+    "--set",
+    "set_values",
+    multiple=True,
+    metavar="SECTION.KEY=VALUE",
+    help="Override one training setting in every arm (repeatable), e.g. --set loss.num_scales=4.",
+)
 @click.pass_context
 def experiment_command(
     ctx: click.Context,
@@ -280,7 +316,10 @@ def experiment_command(
 
     if (frames_root is None) != (eval_frames is None):
         raise click.UsageError("--frames and --eval go together")
-    settings = ExperimentSettings(arms=tuple(a.strip() for a in arms.split(",")), seeds=_ints(seeds), **options)
+    extra = parse_overrides(options.pop("set_values"), TrainConfig)
+    settings = ExperimentSettings(
+        arms=tuple(a.strip() for a in arms.split(",")), seeds=_ints(seeds), extra=extra, **options
+    )
     ctx.meta["interrupt_hint"] = f"Finished runs are kept in {out}/results.json; run the same command to continue."
     t0 = time.monotonic()
 
@@ -295,13 +334,17 @@ def experiment_command(
     finally:
         bar.close()
     summary = results["summary"]
-    t = ui.table(["arm", "abs_rel", "range", "a1", "steps/s"])
+    t = ui.table(["arm", "abs_rel", "range", "a1", "t agree", "steps/s"])
     for arm, a in summary["arms"].items():
         rng = f"{a['abs_rel']['min']:.4f}-{a['abs_rel']['max']:.4f}"
-        ui.add_row(t, [arm, f"{a['abs_rel']['mean']:.4f}", rng, f"{a['a1']['mean']:.3f}", f"{a['steps_per_s']:.2f}"])
+        agree = "" if a.get("translation_agree") is None else f"{a['translation_agree']:.0%}"
+        ui.add_row(
+            t, [arm, f"{a['abs_rel']['mean']:.4f}", rng, f"{a['a1']['mean']:.3f}", agree, f"{a['steps_per_s']:.2f}"]
+        )
     const = summary["constant_depth"]
-    ui.add_row(t, ["constant", f"{const['abs_rel']:.4f}", "", f"{const['a1']:.3f}", ""], style="dim")
+    ui.add_row(t, ["constant", f"{const['abs_rel']:.4f}", "", f"{const['a1']:.3f}", "", ""], style="dim")
     ui.print_table(t)
     for key, value in summary["verdict"].items():
         ui.echo(f"{key}: {value}")
+    ui.echo("t agree: share of training pairs whose translation the pose network points within 90 deg of the pair's")
     ui.echo(f"wrote {out}/results.json and {out}/results.png")

@@ -166,11 +166,13 @@ def evaluate(
     stride: int = 1,
     device: str | None = None,
     precision: str = "fp32",
+    pairs: str | os.PathLike | list | None = None,
 ) -> dict[str, Any]:
     """Score a run's depth network on ``frames`` under ``protocol`` (``max_depth``, ``min_depth`` and
     ``depth_scale`` override its values); the result (also written to ``out`` as JSON) holds the
     METRICS at top level, ``num_images``, the checkpoint and its step, the protocol, and
-    ``constant_depth``, the same metrics of a constant prediction."""
+    ``constant_depth``, the same metrics of a constant prediction. With ``pairs`` (weakrect
+    datasets, typically the run's own) it also holds ``motion``: :func:`motion_agreement` on them."""
     if protocol not in PROTOCOLS:
         raise InputError(f"--protocol must be one of {', '.join(PROTOCOLS)}")
     spec = PROTOCOLS[protocol]
@@ -205,8 +207,101 @@ def evaluate(
     )
     if result["num_images"] == 0:
         raise InputError(f"no frame of {frames} has ground-truth depth in ({min_depth}, {max_depth}) m")
+    if pairs is not None:
+        result["motion"] = motion_agreement(predictor.path, pairs, device=device)
     if out is not None:
         out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
         atomic.write_json(out, result)
+    return result
+
+
+AXES = ("x", "y", "z")  # camera axes: rotation about x is pitch, about y yaw, about z roll
+MIN_AXIS_DEG = 0.1  # below this mean |target| angle about an axis its gain is not defined (null)
+
+
+def _axis_figures(target: np.ndarray, predicted: np.ndarray) -> dict[str, dict[str, float | None]]:
+    """Per camera axis of (N, 3) Rodrigues vectors (radians): mean |target| and |predicted| angle
+    (degrees), the gain (least-squares slope of predicted on target: 1 when the network reproduces
+    the rotation, 0 when it ignores it) and the correlation; gain and correlation are None where the
+    target turns less than ``MIN_AXIS_DEG`` about that axis on average."""
+    out = {}
+    for i, axis in enumerate(AXES):
+        g, p = target[:, i], predicted[:, i]
+        defined = np.degrees(np.abs(g)).mean() >= MIN_AXIS_DEG and len(g) > 1
+        out[axis] = {
+            "target_deg": float(np.degrees(np.abs(g)).mean()),
+            "predicted_deg": float(np.degrees(np.abs(p)).mean()),
+            "gain": float(g @ p / (g @ g)) if defined else None,
+            "corr": float(np.corrcoef(g, p)[0, 1]) if defined and p.std() > 0 else None,
+        }
+    return out
+
+
+@torch.no_grad()
+def motion_agreement(
+    run_or_checkpoint: str | os.PathLike, datasets: str | os.PathLike | list, *, device: str | None = None
+) -> dict[str, Any]:
+    """How well a run's pose network (and rotation network, with the ARN) reproduce the motion of the
+    stored pairs they were trained on: does the network explain a pair's flow by the right rotation
+    and translation, or by another combination with another depth?
+
+    The target of pair (R, t, R0, R1) is its estimated relative pose in the stored cameras,
+    ``R' = R1 R R0^T`` and ``t' = R1 t`` (the identity and t for a ``--no-rectify`` dataset, the
+    rotation left after rectification otherwise; weakrect's two-view estimate, so within its
+    residual of the truth on rendered data). Each pair is fed as stored (no augmentation) at the
+    run's training size, in fp32. With the ARN, its rotation ``R_a`` is scored against ``R'`` and
+    the pose network, which sees frame 1 warped by ``R_a``, against what is left: ``R_a^T R'`` and
+    ``R_a^T t'``.
+
+    Returns ``num_pairs``; ``pose_rotation`` (per camera axis x, y, z: ``target_deg``,
+    ``predicted_deg``, ``gain``, ``corr``, see ``_axis_figures``); ``translation``: ``agree`` (share
+    of pairs whose predicted direction is within 90 deg of the target's) and ``mean_cos``; with the
+    ARN, ``arn_rotation`` as ``pose_rotation``.
+    """
+    from ..geometry import so3_log
+    from .data import PairDataset, resize
+    from .geometry import euler2mat, pose_vec2mat, rotation_warp
+    from .trainer import SCDepth
+
+    path = resolve_checkpoint(run_or_checkpoint)
+    ckpt = load_checkpoint(path)
+    weights = ckpt.get("weights", ckpt.get("model"))
+    model = SCDepth(arn=any(k.startswith("rotation_net.") for k in weights))
+    model.load_state_dict(weights)
+    dev = resolve_device(device)
+    model.to(dev).eval()
+    size = tuple(int(v) for v in ckpt["size"])
+    pairs = PairDataset(datasets if isinstance(datasets, list) else [datasets], size=size)
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("target", "pose", "arn", "pose_target", "t", "t_target")}
+    for i in range(len(pairs)):
+        p = pairs.read(i)
+        images, K = resize([np.asarray(p[k], np.float32) / 255.0 for k in ("image0", "image1")], p["K"], *size)
+        img0, img1 = (normalize(torch.from_numpy(im.transpose(2, 0, 1)).unsqueeze(0)).to(dev) for im in images)
+        Kt = torch.as_tensor(K, dtype=torch.float32, device=dev).unsqueeze(0)
+        R1 = np.asarray(p["R1"], np.float64)
+        R_target = R1 @ np.asarray(p["R"], np.float64) @ np.asarray(p["R0"], np.float64).T
+        t_target = R1 @ np.asarray(p["t"], np.float64).reshape(3)
+        rows["target"].append(so3_log(R_target))
+        if model.rotation_net is not None:
+            R_a = euler2mat(model.rotation_net(img0, img1)).float()
+            img1 = rotation_warp(img1, R_a, Kt)[0]
+            R_a = R_a[0].cpu().numpy().astype(np.float64)
+            rows["arn"].append(so3_log(R_a))
+            R_target, t_target = R_a.T @ R_target, R_a.T @ t_target
+        pose = pose_vec2mat(model.pose_net(img0, img1).float())[0].cpu().numpy().astype(np.float64)
+        rows["pose"].append(so3_log(pose[:, :3]))
+        rows["pose_target"].append(so3_log(R_target))
+        rows["t"].append(pose[:, 3])
+        rows["t_target"].append(t_target)
+    pairs.close()
+    t, tt = np.array(rows["t"]), np.array(rows["t_target"])
+    cos = (t * tt).sum(1) / np.maximum(np.linalg.norm(t, axis=1) * np.linalg.norm(tt, axis=1), 1e-12)
+    result: dict[str, Any] = {
+        "num_pairs": len(t),
+        "pose_rotation": _axis_figures(np.array(rows["pose_target"]), np.array(rows["pose"])),
+        "translation": {"agree": float(np.mean(cos > 0)), "mean_cos": float(np.mean(cos))},
+    }
+    if rows["arn"]:
+        result["arn_rotation"] = _axis_figures(np.array(rows["target"]), np.array(rows["arn"]))
     return result

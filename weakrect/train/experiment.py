@@ -16,8 +16,11 @@ Each arm trains with the same seeds, budget and recipe where they are comparable
   sc_depth_pl's inflates that rotation without bound on pairs that turn less than its margin).
 
 Every arm is scored on the held-out frames at each checkpoint (the curves) and at the end
-(``evaluate``: median-scaled, against a constant-depth prediction). Writes ``OUT/results.json``
-after every finished run (a rerun skips finished runs and resumes an interrupted one) and
+(``evaluate``: median-scaled, against a constant-depth prediction), and its networks' motion on
+their own training pairs against the pairs' estimated poses (``motion_agreement``: per camera axis,
+how much of the rotation the pose network reproduces, and the share of pairs whose translation it
+points the right way), which tells whether a network learned the geometry or another explanation.
+Writes ``OUT/results.json`` after every finished run (a rerun skips finished runs and resumes an interrupted one) and
 ``OUT/results.png``: held-out AbsRel over steps per arm, and the final table.
 """
 
@@ -39,7 +42,7 @@ from ..errors import ConfigError, InputError
 from ..io import atomic
 from ..preprocess import PreprocessConfig, preprocess
 from .config import ARN_RECIPE, PAIR_RECIPE, resolve_train_config
-from .evaluate import METRICS, evaluate
+from .evaluate import METRICS, evaluate, motion_agreement
 from .trainer import MODEL, train
 
 ARMS = {  # name: (dataset, recipe)
@@ -191,6 +194,8 @@ def run_one(
         "final_loss": float(np.mean([r["loss"] for r in train_rows[-5:]])),
         "metrics": {k: scores[k] for k in METRICS},
         "constant_depth": {k: scores["constant_depth"][k] for k in METRICS},
+        # the networks' motion on their own training pairs against the pairs' estimated poses
+        "motion": motion_agreement(run / MODEL, str(data[dataset])),
         "curve": _curve(sorted(curve, key=lambda c: c["step"])),
         "loss_curve": {"step": [r["step"] for r in train_rows], "loss": [r["loss"] for r in train_rows]},
     }
@@ -212,6 +217,10 @@ def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
                 for k in METRICS
             },
             "steps_per_s": float(np.mean([r["steps_per_s"] for r in mine])),
+            # share of training pairs whose translation the pose network points the right way
+            "translation_agree": float(np.mean([r["motion"]["translation"]["agree"] for r in mine]))
+            if all("motion" in r for r in mine)
+            else None,
         }
     constant = runs[0]["constant_depth"] if runs else {}
     verdict = {}
@@ -318,6 +327,10 @@ def run_comparison(
             if on_run is not None:
                 on_run(todo.index((arm, seed)), len(todo), arm, seed)
             done[(arm, seed)] = run_one(out, arm, seed, data, s, progress)
+        elif "motion" not in done[(arm, seed)]:  # finished before the motion figures existed
+            model = out / "runs" / f"{arm}-seed{seed}" / MODEL
+            if model.is_file():
+                done[(arm, seed)]["motion"] = motion_agreement(model, str(data[ARMS[arm][0]]))
         runs.append(done[(arm, seed)])
         results = {
             "settings": asdict(s),
