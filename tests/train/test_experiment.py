@@ -16,7 +16,7 @@ from weakrect.errors import ConfigError
 from weakrect.train.data import PairDataset, normalize, resize
 from weakrect.train.evaluate import motion_agreement
 from weakrect.train.experiment import ExperimentSettings, run_comparison
-from weakrect.train.networks import PoseResNet
+from weakrect.train.networks import DISP_ALPHA, DISP_BETA, DispResNet, PoseResNet
 from weakrect.train.trainer import load_checkpoint
 
 TINY = ExperimentSettings(
@@ -99,6 +99,7 @@ def test_motion_agreement_scores_the_pose_network_against_the_pairs(experiment, 
     run = next(r for r in results["runs"] if r["arm"] == "raw")
     for r in results["runs"]:
         assert r["motion"]["num_pairs"] > 0 and set(r["motion"]["pose_rotation"]) == {"x", "y", "z"}
+        assert 0 <= r["motion"]["depth"]["saturated"] <= 1 and r["motion"]["depth"]["spread"] > 0
         assert ("arn_rotation" in r["motion"]) == (r["arm"] == "raw-arn")
 
     ckpt = load_checkpoint(out / "runs" / f"raw-seed{run['seed']}" / "model.pt")
@@ -116,8 +117,13 @@ def test_motion_agreement_scores_the_pose_network_against_the_pairs(experiment, 
         rows = [oracle[a.numpy().tobytes() + b.numpy().tobytes()] for a, b in zip(img0, img1)]
         return torch.tensor(np.stack(rows), dtype=torch.float32)
 
+    def saturated(self, img):  # a depth head stuck at its largest disparity: constant depth
+        return [torch.full_like(img[:, :1], DISP_ALPHA + DISP_BETA)]
+
     monkeypatch.setattr(PoseResNet, "forward", forward)
+    monkeypatch.setattr(DispResNet, "forward", saturated)
     scored = motion_agreement(out / "runs" / "raw-seed0", dataset)
+    assert scored["depth"]["saturated"] == 1.0 and scored["depth"]["spread"] < 1e-5
     assert scored["num_pairs"] == len(oracle)
     yaw = scored["pose_rotation"]["y"]
     assert yaw["target_deg"] > 1.0 and yaw["gain"] == pytest.approx(1.0, abs=1e-4) and yaw["corr"] > 0.999

@@ -36,7 +36,7 @@ from ..io.depth import read_depth
 from ..io.frames import read_frame_strict
 from ..io.groundtruth import colour_depth_frames, frame_stem
 from .data import normalize
-from .networks import DispResNet
+from .networks import DISP_ALPHA, DISP_BETA, DispResNet
 from .precision import autocast, resolve_precision
 from .protocols import PROTOCOLS, Protocol  # noqa: F401  (Protocol is part of this API)
 from .trainer import CHECKPOINT_DIR, LAST, MODEL, load_checkpoint, resolve_device
@@ -257,7 +257,10 @@ def motion_agreement(
     Returns ``num_pairs``; ``pose_rotation`` (per camera axis x, y, z: ``target_deg``,
     ``predicted_deg``, ``gain``, ``corr``, see ``_axis_figures``); ``translation``: ``agree`` (share
     of pairs whose predicted direction is within 90 deg of the target's) and ``mean_cos``; with the
-    ARN, ``arn_rotation`` as ``pose_rotation``.
+    ARN, ``arn_rotation`` as ``pose_rotation``; and ``depth``, the depth network on frame 0:
+    ``saturated`` (share of pixels whose disparity lies within 1 % of the sigmoid head's largest,
+    ``DISP_ALPHA + DISP_BETA``, where it has no gradient left) and ``spread`` (per image, the
+    standard deviation of depth over its mean, averaged: 0 for a constant depth).
     """
     from ..geometry import so3_log
     from .data import PairDataset, resize
@@ -273,7 +276,9 @@ def motion_agreement(
     model.to(dev).eval()
     size = tuple(int(v) for v in ckpt["size"])
     pairs = PairDataset(datasets if isinstance(datasets, list) else [datasets], size=size)
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("target", "pose", "arn", "pose_target", "t", "t_target")}
+    keys = ("target", "pose", "arn", "pose_target", "t", "t_target", "saturated", "spread")
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    top = 0.99 * DISP_ALPHA + DISP_BETA
     for i in range(len(pairs)):
         p = pairs.read(i)
         images, K = resize([np.asarray(p[k], np.float32) / 255.0 for k in ("image0", "image1")], p["K"], *size)
@@ -283,6 +288,10 @@ def motion_agreement(
         R_target = R1 @ np.asarray(p["R"], np.float64) @ np.asarray(p["R0"], np.float64).T
         t_target = R1 @ np.asarray(p["t"], np.float64).reshape(3)
         rows["target"].append(so3_log(R_target))
+        disp = model.depth_net(img0)[0].float()
+        rows["saturated"].append(float((disp > top).float().mean()))
+        depth = 1.0 / disp
+        rows["spread"].append(float(depth.std() / depth.mean()))
         if model.rotation_net is not None:
             R_a = euler2mat(model.rotation_net(img0, img1)).float()
             img1 = rotation_warp(img1, R_a, Kt)[0]
@@ -301,6 +310,7 @@ def motion_agreement(
         "num_pairs": len(t),
         "pose_rotation": _axis_figures(np.array(rows["pose_target"]), np.array(rows["pose"])),
         "translation": {"agree": float(np.mean(cos > 0)), "mean_cos": float(np.mean(cos))},
+        "depth": {"saturated": float(np.mean(rows["saturated"])), "spread": float(np.mean(rows["spread"]))},
     }
     if rows["arn"]:
         result["arn_rotation"] = _axis_figures(np.array(rows["target"]), np.array(rows["arn"]))

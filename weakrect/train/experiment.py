@@ -327,7 +327,7 @@ def run_comparison(
             if on_run is not None:
                 on_run(todo.index((arm, seed)), len(todo), arm, seed)
             done[(arm, seed)] = run_one(out, arm, seed, data, s, progress)
-        elif "motion" not in done[(arm, seed)]:  # finished before the motion figures existed
+        elif "depth" not in done[(arm, seed)].get("motion", {}):  # finished before these figures existed
             model = out / "runs" / f"{arm}-seed{seed}" / MODEL
             if model.is_file():
                 done[(arm, seed)]["motion"] = motion_agreement(model, str(data[ARMS[arm][0]]))
