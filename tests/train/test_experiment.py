@@ -130,6 +130,7 @@ def test_motion_agreement_scores_the_pose_network_against_the_pairs(experiment, 
     assert yaw["predicted_deg"] == pytest.approx(yaw["target_deg"], rel=1e-4)
     assert scored["translation"]["agree"] == (1.0 if sign > 0 else 0.0)
     assert scored["translation"]["mean_cos"] == pytest.approx(sign, abs=1e-5)
+    assert motion_agreement(out / "runs" / "raw-seed0", dataset, max_pairs=5)["num_pairs"] == 5
 
 
 def test_the_command_passes_set_to_every_arm_and_refuses_unknown_settings(tmp_path, monkeypatch):

@@ -217,6 +217,7 @@ def evaluate(
 
 
 AXES = ("x", "y", "z")  # camera axes: rotation about x is pitch, about y yaw, about z roll
+MOTION_MAX_PAIRS = 1000  # motion_agreement scores at most this many pairs, evenly spaced
 MIN_AXIS_DEG = 0.1  # below this mean |target| angle about an axis its gain is not defined (null)
 
 
@@ -240,7 +241,11 @@ def _axis_figures(target: np.ndarray, predicted: np.ndarray) -> dict[str, dict[s
 
 @torch.no_grad()
 def motion_agreement(
-    run_or_checkpoint: str | os.PathLike, datasets: str | os.PathLike | list, *, device: str | None = None
+    run_or_checkpoint: str | os.PathLike,
+    datasets: str | os.PathLike | list,
+    *,
+    device: str | None = None,
+    max_pairs: int | None = MOTION_MAX_PAIRS,
 ) -> dict[str, Any]:
     """How well a run's pose network (and rotation network, with the ARN) reproduce the motion of the
     stored pairs they were trained on: does the network explain a pair's flow by the right rotation
@@ -250,7 +255,8 @@ def motion_agreement(
     ``R' = R1 R R0^T`` and ``t' = R1 t`` (the identity and t for a ``--no-rectify`` dataset, the
     rotation left after rectification otherwise; weakrect's two-view estimate, so within its
     residual of the truth on rendered data). Each pair is fed as stored (no augmentation) at the
-    run's training size, in fp32. With the ARN, its rotation ``R_a`` is scored against ``R'`` and
+    run's training size, in fp32; at most ``max_pairs`` of them, evenly spaced over the datasets
+    (None: all). With the ARN, its rotation ``R_a`` is scored against ``R'`` and
     the pose network, which sees frame 1 warped by ``R_a``, against what is left: ``R_a^T R'`` and
     ``R_a^T t'``.
 
@@ -279,8 +285,10 @@ def motion_agreement(
     keys = ("target", "pose", "arn", "pose_target", "t", "t_target", "saturated", "spread")
     rows: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     top = 0.99 * DISP_ALPHA + DISP_BETA
-    for i in range(len(pairs)):
-        p = pairs.read(i)
+    n = len(pairs)
+    chosen = range(n) if max_pairs is None or n <= max_pairs else np.unique(np.linspace(0, n - 1, max_pairs).round())
+    for i in chosen:
+        p = pairs.read(int(i))
         images, K = resize([np.asarray(p[k], np.float32) / 255.0 for k in ("image0", "image1")], p["K"], *size)
         img0, img1 = (normalize(torch.from_numpy(im.transpose(2, 0, 1)).unsqueeze(0)).to(dev) for im in images)
         Kt = torch.as_tensor(K, dtype=torch.float32, device=dev).unsqueeze(0)
