@@ -250,7 +250,7 @@ def plot(results: dict[str, Any], path: Path) -> Path:
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
-    fig, (ax, tab) = plt.subplots(1, 2, figsize=(11, 4.5), dpi=100, gridspec_kw={"width_ratios": [3, 2]})
+    fig, (ax, tab) = plt.subplots(1, 2, figsize=(12.5, 4.5), dpi=100, gridspec_kw={"width_ratios": [3, 2.5]})
     colours = {"raw": "tab:red", "rectified": "tab:blue", "raw-arn": "tab:green"}
     for arm in results["summary"]["arms"]:
         curves = [r["curve"] for r in results["runs"] if r["arm"] == arm and r["curve"]["step"]]
@@ -275,12 +275,15 @@ def plot(results: dict[str, Any], path: Path) -> Path:
             f"{a['abs_rel']['mean']:.4f}",
             f"{a['abs_rel']['min']:.4f}-{a['abs_rel']['max']:.4f}",
             f"{a['a1']['mean']:.3f}",
+            "" if a.get("translation_agree") is None else f"{a['translation_agree']:.0%}",
         ]
         for arm, a in results["summary"]["arms"].items()
     ]
     if constant is not None:
-        rows.append(["constant", f"{constant:.4f}", "", f"{results['summary']['constant_depth']['a1']:.3f}"])
-    table = tab.table(cellText=rows, colLabels=["arm", "AbsRel", "seeds' range", "a1"], loc="center")
+        rows.append(["constant", f"{constant:.4f}", "", f"{results['summary']['constant_depth']['a1']:.3f}", ""])
+    # t agree: the share of training pairs whose translation the pose network points the right way
+    labels = ["arm", "AbsRel", "seeds' range", "a1", "t agree"]
+    table = tab.table(cellText=rows, colLabels=labels, colWidths=[0.2, 0.17, 0.3, 0.14, 0.17], loc="center")
     table.auto_set_font_size(False)
     table.set_fontsize(9)
     table.scale(1, 1.6)
