@@ -40,7 +40,8 @@ def fit(dataset: str, items: list[int], scales: int, steps: int, precision: str)
         {"loss": {"num_scales": scales}},
     )
     pairs = PairDataset([dataset])
-    batch = [pairs[i] for i in items]
+    stored = [pairs.read(i) for i in items]
+    batch = [pairs.sample(p) for p in stored]
     img0, img1, K = (torch.stack([b[k] for b in batch]) for k in ("img0", "img1", "K"))
     torch.manual_seed(0)
     model = SCDepth(False)
@@ -58,10 +59,9 @@ def fit(dataset: str, items: list[int], scales: int, steps: int, precision: str)
     with torch.no_grad():
         t = pose_vec2mat(model.pose_net(img0, img1).float())[:, :, 3].numpy().astype(np.float64)
     rows = []
-    for j, i in enumerate(items):
-        p = pairs.read(i)
+    for i, p, tj in zip(items, stored, t):
         target = np.asarray(p["R1"]) @ np.asarray(p["t"]).reshape(3)
-        cos = float(t[j] @ target / max(np.linalg.norm(t[j]) * np.linalg.norm(target), 1e-12))
+        cos = float(tj @ target / max(np.linalg.norm(tj) * np.linalg.norm(target), 1e-12))
         rows.append({"pair": i, "frames": [p["frame0"], p["frame1"]], "parallax_px": p["parallax_px"], "cos": cos})
     pairs.close()
     return {

@@ -242,10 +242,17 @@ class PairDataset(Dataset):
     def __getitem__(self, position: int) -> dict[str, Any]:
         position = int(position) + self.epoch * len(self.refs)
         item = self.item_at(position)
-        pair = self.read(item)
+        sample = self.sample(self.read(item), position)
+        sample["index"] = item
+        return sample
+
+    def sample(self, pair: dict[str, Any], position: int | None = None) -> dict[str, torch.Tensor]:
+        """What the networks see of a stored pair (as :meth:`read` returns it): ``img0``, ``img1`` and
+        ``K`` as in the class docstring, at the dataset's size; augmented as stream ``position`` is
+        when the dataset augments and a position is given, else as stored."""
         images = [np.asarray(pair[k], dtype=np.float32) / 255.0 for k in ("image0", "image1")]
         images, K = resize(images, pair["K"], *self.size)
-        if self.augmentation is not None:
+        if self.augmentation is not None and position is not None:
             rng = np.random.default_rng([self.seed, 1, position])
             images, K = self.augmentation.apply(images, K, rng)
         sample = {
@@ -253,7 +260,6 @@ class PairDataset(Dataset):
             for i, im in enumerate(images)
         }
         sample["K"] = torch.from_numpy(np.asarray(K, dtype=np.float32))
-        sample["index"] = item
         return sample
 
 

@@ -39,7 +39,7 @@ from .data import normalize
 from .networks import DISP_ALPHA, DISP_BETA, DispResNet
 from .precision import autocast, resolve_precision
 from .protocols import PROTOCOLS, Protocol  # noqa: F401  (Protocol is part of this API)
-from .trainer import CHECKPOINT_DIR, LAST, MODEL, load_checkpoint, resolve_device
+from .trainer import CHECKPOINT_DIR, LAST, MODEL, checkpoint_config, checkpoint_weights, load_checkpoint, resolve_device
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "log10", "a1", "a2", "a3")
 
@@ -136,7 +136,7 @@ class DepthPredictor:
         self.normalise = "input" in ckpt
         self.net = DispResNet()
         prefix = "depth_net."
-        weights = ckpt.get("weights", ckpt.get("model"))
+        weights = checkpoint_weights(ckpt)
         self.net.load_state_dict({k[len(prefix) :]: v for k, v in weights.items() if k.startswith(prefix)})
         self.net.to(self.device).eval()
 
@@ -269,15 +269,13 @@ def motion_agreement(
     standard deviation of depth over its mean, averaged: 0 for a constant depth).
     """
     from ..geometry import so3_log
-    from .data import PairDataset, resize
+    from .data import PairDataset
     from .geometry import euler2mat, pose_vec2mat, rotation_warp
     from .trainer import SCDepth
 
-    path = resolve_checkpoint(run_or_checkpoint)
-    ckpt = load_checkpoint(path)
-    weights = ckpt.get("weights", ckpt.get("model"))
-    model = SCDepth(arn=any(k.startswith("rotation_net.") for k in weights))
-    model.load_state_dict(weights)
+    ckpt = load_checkpoint(resolve_checkpoint(run_or_checkpoint))
+    model = SCDepth(arn=checkpoint_config(ckpt).model.arn)
+    model.load_state_dict(checkpoint_weights(ckpt))
     dev = resolve_device(device)
     model.to(dev).eval()
     size = tuple(int(v) for v in ckpt["size"])
@@ -289,9 +287,8 @@ def motion_agreement(
     chosen = range(n) if max_pairs is None or n <= max_pairs else np.unique(np.linspace(0, n - 1, max_pairs).round())
     for i in chosen:
         p = pairs.read(int(i))
-        images, K = resize([np.asarray(p[k], np.float32) / 255.0 for k in ("image0", "image1")], p["K"], *size)
-        img0, img1 = (normalize(torch.from_numpy(im.transpose(2, 0, 1)).unsqueeze(0)).to(dev) for im in images)
-        Kt = torch.as_tensor(K, dtype=torch.float32, device=dev).unsqueeze(0)
+        sample = pairs.sample(p)
+        img0, img1, Kt = (sample[k].unsqueeze(0).to(dev) for k in ("img0", "img1", "K"))
         R1 = np.asarray(p["R1"], np.float64)
         R_target = R1 @ np.asarray(p["R"], np.float64) @ np.asarray(p["R0"], np.float64).T
         t_target = R1 @ np.asarray(p["t"], np.float64).reshape(3)

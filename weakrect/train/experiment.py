@@ -135,11 +135,15 @@ def _curve(values: list[dict[str, float]]) -> dict[str, list[float]]:
     return {"step": [v["step"] for v in values], "abs_rel": [v["abs_rel"] for v in values]}
 
 
+def _run_dir(out: Path, arm: str, seed: int) -> Path:
+    return out / "runs" / f"{arm}-seed{seed}"
+
+
 def run_one(
     out: Path, arm: str, seed: int, data: dict[str, Path], s: ExperimentSettings, progress: Callable[..., None] | None
 ) -> dict[str, Any]:
     """Train and score one arm with one seed (resumed when an earlier attempt was interrupted)."""
-    run = out / "runs" / f"{arm}-seed{seed}"
+    run = _run_dir(out, arm, seed)
     dataset, recipe = ARMS[arm]
     resume = (run / "checkpoints" / "last.pt").is_file()
     if not resume and run.exists():  # interrupted before its first checkpoint: start it again
@@ -331,7 +335,7 @@ def run_comparison(
                 on_run(todo.index((arm, seed)), len(todo), arm, seed)
             done[(arm, seed)] = run_one(out, arm, seed, data, s, progress)
         elif "depth" not in done[(arm, seed)].get("motion", {}):  # finished before these figures existed
-            model = out / "runs" / f"{arm}-seed{seed}" / MODEL
+            model = _run_dir(out, arm, seed) / MODEL
             if model.is_file():
                 done[(arm, seed)]["motion"] = motion_agreement(model, str(data[ARMS[arm][0]]))
         runs.append(done[(arm, seed)])

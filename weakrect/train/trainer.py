@@ -194,6 +194,11 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     return ckpt
 
 
+def checkpoint_weights(ckpt: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The networks' state dict of what :func:`load_checkpoint` read (a run's weights or a checkpoint)."""
+    return ckpt.get("weights", ckpt.get("model"))
+
+
 def _dataset_fingerprints(datasets: list[str]) -> list[dict[str, str]]:
     return [{"path": str(Path(d).resolve()), "fingerprint": fingerprint(load_manifest(d))} for d in datasets]
 
