@@ -4,8 +4,9 @@ Inputs: 640x480 synthetic handheld sequences (default 200 and 600 frames), --eve
 Prints candidate pairs per second, time per stage and peak memory for both, the accuracy of both
 on the exact ground truth, and a table of every input side by side with weakrect's speed-up over
 both naive variants. weakrect runs with its defaults (`--rotations graph`), each run printing the
-averaging's share of its time; a `--rotations pairwise` run on the first input is shown beside it,
-and the averaging alone is timed on a synthetic band graph (`--graph-keys`).
+averaging's share of its time, and beside it the same runs with `--matcher float32` (the
+accelerated engine's effect; identical output); a `--rotations pairwise` run on the first input is
+shown too, and the averaging alone is timed on a synthetic band graph (`--graph-keys`).
 `--long 2000` also measures peak memory on a long sequence (rendered at key frames only, which is
 all the pipeline reads at --every 10).
 """
@@ -197,6 +198,7 @@ def table(rows: list[dict]) -> None:
     cell("candidate pairs", lambda r: str(r["ours"]["pairs"]))
     cell(f"weakrect --jobs {rows[0]['jobs']}, pairs/s", lambda r: rate(r["ours"]))
     cell("  matcher", lambda r: r["ours"]["matcher"])
+    cell("  same, --matcher float32", lambda r: rate(r["float32"]))
     for threads, label in NAIVE.items():
         cell(f"naive, {label}, pairs/s", lambda r, t=threads: rate(r["naive"].get(t)))
     for threads, label in NAIVE.items():
@@ -207,6 +209,7 @@ def table(rows: list[dict]) -> None:
             ),
         )
     cell("residual weakrect, deg", lambda r: residual(r["ours"]))
+    cell("residual float32 matcher, deg", lambda r: residual(r["float32"]))
     cell("residual naive (1 thread), deg", lambda r: residual(r["naive"].get(1)))
     width = max(len(k) for k in cells) + 2
     print()
@@ -241,6 +244,7 @@ def main() -> int:
     )
     ap.add_argument("--repeat", type=int, default=3, help="weakrect runs; the median one is reported")
     ap.add_argument("--skip-pairwise", action="store_true", help="no --rotations pairwise run")
+    ap.add_argument("--skip-float32", action="store_true", help="no --matcher float32 runs beside the default's engine")
     ap.add_argument(
         "--graph-keys", type=int, default=10000, help="key frames of the synthetic graph to average (0: skip)"
     )
@@ -253,18 +257,32 @@ def main() -> int:
         raw = render(ROOT / f"keys{frames}", frames, every, all_frames=False)
         print(f"input: key frames of a {frames}-frame synthetic 640x480 sequence, --every {every} --k 10")
         # this machine's speed drifts from run to run: weakrect (seconds) runs --repeat times and
-        # its median run is compared; the naive baseline runs once (minutes, so it averages itself)
-        runs = sorted(
-            (weakrect_run(raw, ROOT / "weakrect", args.jobs, 1) for _ in range(args.repeat)),
-            key=lambda r: r["wall_s"],
-        )
+        # its median run is compared; the naive baseline runs once (minutes, so it averages itself).
+        # The --matcher float32 runs (the accelerated engine's effect) alternate with the default's,
+        # so a drift of the machine's speed does not fall on one of them.
+        compare = not args.skip_float32
+        runs, f32 = [], []
+        for _ in range(args.repeat):
+            runs.append(weakrect_run(raw, ROOT / "weakrect", args.jobs, 1))
+            if compare and runs[0]["matcher"] != "float32":
+                f32.append(weakrect_run(raw, ROOT / "weakrect", args.jobs, 1, "float32"))
+        runs.sort(key=lambda r: r["wall_s"])
+        f32.sort(key=lambda r: r["wall_s"])
         ours = runs[len(runs) // 2]
         show(f"weakrect --jobs {args.jobs}", ours)
         graph_share(ours)
         if len(runs) > 1:
             rates = ", ".join(f"{r['pairs_per_s']:.1f}" for r in runs)
             print(f"{'':<22} {len(runs)} runs: {rates} pairs/s (median shown)")
-        row = {"frames": frames, "jobs": args.jobs, "raw": raw, "ours": ours, "naive": {}}
+        row = {"frames": frames, "jobs": args.jobs, "raw": raw, "ours": ours, "naive": {}, "float32": None}
+        if f32:
+            row["float32"] = f32[len(f32) // 2]
+            show("--matcher float32", row["float32"])
+            rates = ", ".join(f"{r['pairs_per_s']:.1f}" for r in f32)
+            print(
+                f"{'':<22} {len(f32)} runs: {rates} pairs/s; {ours['matcher']} is "
+                f"{ours['pairs_per_s'] / row['float32']['pairs_per_s']:.2f}x float32 (medians)"
+            )
         if not args.skip_naive:
             # The issue's baseline runs "in one process": one OpenCV thread, as weakrect's workers.
             # The same script left to OpenCV's own threading (every core) is shown beside it.
@@ -292,7 +310,7 @@ def main() -> int:
         keys = render(ROOT / f"keys{args.long}", args.long, every, all_frames=False)
         long = weakrect_run(keys, ROOT / "weakrect_long", args.jobs, 1)
         show(f"weakrect {args.long} frames", long)
-        # memory against length with the same matcher (the int8 one loads torch: a fixed cost)
+        # memory against length with the same matcher (an accelerated one loads torch's library: a fixed cost)
         first = rows[0]
         same = (
             first["ours"]

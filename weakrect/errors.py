@@ -22,7 +22,7 @@ class DatasetError(WeakrectError):
 
 
 class MatcherUnavailableError(ConfigError):
-    """The ratio-test engine asked for (``--matcher int8``) cannot run in this process. Exit code 2."""
+    """The ratio-test engine asked for (``--matcher bf16`` or ``int8``) cannot run in this process. Exit code 2."""
 
 
 class OutputBusyError(InputError):

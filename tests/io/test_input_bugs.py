@@ -177,39 +177,64 @@ def test_rerun_of_a_finished_video_run_decodes_nothing(clip, tmp_path, monkeypat
 
 
 # ---------------------------------------------------------------------------------------------
-# 4. The int8 matcher: decided once, in the main process
+# 4. The accelerated matchers: decided once, in the main process
 
 
 @pytest.fixture
-def no_int8(monkeypatch):
-    monkeypatch.setattr(matching, "_ENGINE", [None, "simulated: no oneDNN int8 kernels"])
+def no_engines(monkeypatch):
+    monkeypatch.setattr(
+        matching,
+        "_ENGINES",
+        {"int8": (None, "simulated: no oneDNN int8 kernels"), "bf16": (None, "simulated: no MKL bf16 product")},
+    )
 
 
-def test_explicit_int8_that_cannot_run_is_refused_before_work(no_int8, small_synthetic, tmp_path):
+@pytest.mark.parametrize("name", ["bf16", "int8"])
+def test_explicit_engine_that_cannot_run_is_refused_before_work(name, no_engines, small_synthetic, tmp_path):
     out = tmp_path / "ds"
-    with pytest.raises(MatcherUnavailableError, match="int8"):
-        preprocess(small_synthetic["dir"], out, _fast(), matcher="int8", backend="sequential")
+    with pytest.raises(MatcherUnavailableError, match=name):
+        preprocess(small_synthetic["dir"], out, _fast(), matcher=name, backend="sequential")
     assert not list(out.glob("shards/*.h5")) and not (out / "manifest.json").exists()
     r = CliRunner().invoke(
         main,
-        ["preprocess", str(small_synthetic["dir"]), str(tmp_path / "ds2"), *FAST_ARGS, "--matcher", "int8"],
+        ["preprocess", str(small_synthetic["dir"]), str(tmp_path / "ds2"), *FAST_ARGS, "--matcher", name],
     )
-    assert r.exit_code == 2 and "simulated: no oneDNN int8 kernels" in r.output and "float32" in r.output
+    assert r.exit_code == 2 and "simulated: no" in r.output and "float32" in r.output
 
 
-def test_auto_records_the_engine_it_used(no_int8, small_synthetic, tmp_path, monkeypatch):
-    monkeypatch.setattr(driver, "INT8_MIN_PAIRS_PER_WORKER", 0)  # long enough for int8, were it there
+def test_auto_records_the_engine_it_used(no_engines, small_synthetic, tmp_path, monkeypatch):
+    # long enough for either engine, were it there
+    monkeypatch.setattr(driver, "AUTO_MIN_PAIRS_PER_WORKER", {"bf16": 0, "int8": 0})
     manifest = preprocess(small_synthetic["dir"], tmp_path / "ds", _fast(), matcher="auto", backend="sequential")
     assert manifest["options"]["matcher"] == "float32" and manifest["num_pairs"] > 0
 
 
-def test_a_worker_never_falls_back_from_int8(no_int8):
+def test_auto_prefers_bf16_and_takes_int8_without_it(monkeypatch):
+    monkeypatch.setattr(driver, "AUTO_MIN_PAIRS_PER_WORKER", {"bf16": 10, "int8": 20})
+    present = object()
+    config = PreprocessConfig.from_dict({**FAST, "execution": {"jobs": 1, "matcher": "auto"}})
+    for available, pairs, expected in (
+        ({"bf16", "int8"}, 100, "bf16"),
+        ({"int8"}, 100, "int8"),
+        ({"int8"}, 15, "float32"),  # too short to repay loading int8
+        ({"bf16", "int8"}, 5, "float32"),
+        (set(), 100, "float32"),
+    ):
+        monkeypatch.setattr(
+            matching, "_ENGINES", {n: (present if n in available else None, "x") for n in ("bf16", "int8")}
+        )
+        got = driver._choose_matcher(config, pairs)
+        assert got == expected, (available, pairs)
+
+
+@pytest.mark.parametrize("name", ["bf16", "int8"])
+def test_a_worker_never_falls_back_from_an_engine(name, no_engines):
     rng = np.random.default_rng(0)
     d = rng.integers(0, 256, (50, 128)).astype(np.float32)
     f = matching.Features(np.zeros((50, 2), np.float32), d, *(np.zeros(50, np.float32),) * 3, (10, 10))
     assert len(matching.ratio_test_matches(f, f, 0.8, "float32")) == 50
     with pytest.raises(MatcherUnavailableError):
-        matching.ratio_test_matches(f, f, 0.8, "int8")
+        matching.ratio_test_matches(f, f, 0.8, name)
 
 
 # ---------------------------------------------------------------------------------------------

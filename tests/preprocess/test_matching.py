@@ -60,23 +60,52 @@ def test_ratio_test_is_exact_across_blocks():
     np.testing.assert_array_equal(matching.ratio_test_matches(f0, f1, 0.8), expected)
 
 
-def test_int8_engine_gives_the_float32_matches_exactly():
-    engine = matching.int8_engine()
+@pytest.mark.parametrize("name", ["bf16", "int8"])
+def test_accelerated_engines_give_the_float32_matches_exactly(name):
+    engine = matching.engine(name)
     if engine is None:
-        pytest.skip("torch's oneDNN int8 product is not available or failed its self-test on this machine")
+        pytest.skip(f"the {name} engine is not available or failed its self-test here: {matching._ENGINES[name][1]}")
     K, a, b, *_ = _render_pair(640, 480)
     cfg = matching.MatchingConfig()
     f0 = matching.extract_features(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cfg)
     f1 = matching.extract_features(cv2.cvtColor(b, cv2.COLOR_RGB2GRAY), cfg)
-    assert len(f0) > 2 * matching._BLOCK_ROWS and len(f1) % engine.PAD  # ragged blocks and padded columns
+    assert len(f0) > 2 * matching._BLOCK_ROWS and len(f0) % 256 and len(f1) % 64  # ragged blocks, padded columns
     for x, y in ((f0, f1), (f1, f0)):
         got = engine.nearest_two(x, y)
         expected = matching._nearest_two_float32(x, y)
         for g, e in zip(got, expected):
             np.testing.assert_array_equal(g, e)
         np.testing.assert_array_equal(
-            matching.ratio_test_matches(x, y, 0.8, "int8"), matching.ratio_test_matches(x, y, 0.8)
+            matching.ratio_test_matches(x, y, 0.8, name), matching.ratio_test_matches(x, y, 0.8)
         )
+
+
+def test_bf16_engine_is_exact_at_the_extremes_and_declines_other_descriptors():
+    """The largest scores (all-255 descriptors: |b|^2 = 128 * 255^2 needs all three of its bytes) are
+    exact, and descriptors that are not whole bytes go to the float32 product, not rounded to bf16."""
+    engine = matching.engine("bf16")
+    if engine is None:
+        pytest.skip(f"the bf16 engine is not available here: {matching._ENGINES['bf16'][1]}")
+    rng = np.random.default_rng(3)
+
+    def features(d):
+        zeros = np.zeros(len(d), np.float32)
+        return matching.Features(np.zeros((len(d), 2), np.float32), d.astype(np.float32), zeros, zeros, zeros, (1, 1))
+
+    a = rng.integers(0, 256, (150, 128))
+    b = rng.integers(0, 256, (90, 128))
+    a[:3], b[:2], b[2] = 255, 255, 0
+    a[3, :64], b[3, 64:] = 255, 255  # a row and a column of half-extremes
+    f0, f1 = features(a), features(b)
+    nearest, best, second = engine.nearest_two(f0, f1)
+    dist = (a**2).sum(1)[:, None] + (b**2).sum(1)[None, :] - 2 * a @ b.T
+    rows = np.arange(len(a))
+    np.testing.assert_array_equal(best, dist[rows, nearest])
+    assert np.all(best == dist.min(1))
+    frac = features(a + 0.25)
+    assert engine._query(frac) is None
+    for g, e in zip(engine.nearest_two(frac, f1), matching._nearest_two_float32(frac, f1)):
+        np.testing.assert_array_equal(g, e)
 
 
 def test_gms_on_non_square_images_keeps_correct_matches():
@@ -103,3 +132,21 @@ def test_features_empty_image():
     f = matching.extract_features(np.full((100, 120), 128, np.uint8), matching.MatchingConfig())
     assert len(f) == 0 and f.image_size == (120, 100)
     assert matching.match_pair(f, f, matching.MatchingConfig()).shape == (0, 2)
+
+
+def test_bf16_self_test_catches_a_product_that_is_not_exact(monkeypatch):
+    """A kernel that lost |b|^2's low byte (as a bf16 rounding of the whole norm would) fails the self-test,
+    so such an engine is never used."""
+    engine = matching.engine("bf16")
+    if engine is None:
+        pytest.skip(f"the bf16 engine is not available here: {matching._ENGINES['bf16'][1]}")
+    broken = matching._MKLBF16(engine.gemm)
+    original = broken._reference
+
+    def lossy(f):
+        r = original(f).copy()
+        r[130] = 0  # |b|^2 mod 256 dropped
+        return r
+
+    monkeypatch.setattr(broken, "_reference", lossy)
+    assert engine.self_test() and not broken.self_test()

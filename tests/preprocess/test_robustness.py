@@ -58,13 +58,14 @@ def test_interrupt_then_resume_equals_uninterrupted(small_synthetic, reference, 
     assert not (out / ".work").exists()
 
 
-def test_int8_matcher_writes_the_same_dataset(small_synthetic, reference, tmp_path):
+@pytest.mark.parametrize("name", ["bf16", "int8"])
+def test_accelerated_matchers_write_the_same_dataset(name, small_synthetic, reference, tmp_path):
     from weakrect.preprocess import matching
 
-    if matching.int8_engine() is None:
-        pytest.skip("torch's oneDNN int8 product is not available or failed its self-test on this machine")
-    manifest = preprocess(small_synthetic["dir"], tmp_path / "ds", PreprocessConfig.from_dict(FAST), matcher="int8")
-    assert manifest["options"]["matcher"] == "int8"
+    if matching.engine(name) is None:
+        pytest.skip(f"the {name} engine is not available or failed its self-test here: {matching._ENGINES[name][1]}")
+    manifest = preprocess(small_synthetic["dir"], tmp_path / "ds", PreprocessConfig.from_dict(FAST), matcher=name)
+    assert manifest["options"]["matcher"] == name
     assert pairs_of(tmp_path / "ds") == reference[1]
 
 

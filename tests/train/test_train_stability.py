@@ -120,3 +120,28 @@ def test_the_geometry_term_stays_finite_for_points_on_or_behind_the_source_camer
         (photo + geo).backward()
         assert bool(torch.isfinite(depth.grad).all()) and bool(torch.isfinite(src_depth.grad).all())
         depth.grad = src_depth.grad = None
+
+
+# --- the pose output's scale ---------------------------------------------------------------------
+
+
+def test_pose_scale_multiplies_the_pose_output_and_must_be_positive():
+    """``model.pose_scale`` (the references' 0.01 by default) is the factor on the pose network's
+    output and nothing else: the same weights at 0.1 give ten times the motion."""
+    from weakrect.errors import ConfigError
+    from weakrect.train.config import PAIR_RECIPE, resolve_train_config
+    from weakrect.train.trainer import SCDepth
+
+    torch.manual_seed(0)
+    reference, scaled = SCDepth(), SCDepth(pose_scale=0.1)
+    scaled.load_state_dict(reference.state_dict())
+    x, y = torch.randn(2, 3, H, W), torch.randn(2, 3, H, W)
+    with torch.no_grad():
+        base = reference.pose_net(x, y)
+        torch.testing.assert_close(scaled.pose_net(x, y), 10 * base)
+        torch.testing.assert_close(scaled.depth_net(x)[0], reference.depth_net(x)[0])
+    assert reference.pose_net.scale == 0.01 and float(base.abs().max()) > 0
+    base_cfg = {"datasets": ["d"], "out": "o"}
+    assert resolve_train_config(PAIR_RECIPE, base_cfg).model.pose_scale == 0.01
+    with pytest.raises(ConfigError, match="pose_scale"):
+        resolve_train_config(PAIR_RECIPE, base_cfg, {"model": {"pose_scale": 0.0}})

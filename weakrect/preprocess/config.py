@@ -33,8 +33,9 @@ class ExecutionConfig:
     scheduler: str | None = setting(None, "Dask scheduler address for --backend dask (tcp://host:8786).")
     matcher: str = setting(
         "auto",
-        "Ratio-test engine, identical output: float32 BLAS, or oneDNN int8 through torch (AMX/VNNI); "
-        "auto takes int8 for runs long enough to repay loading torch.",
+        "Ratio-test engine, identical output: float32 BLAS, bf16 (MKL's AMX product from torch's library, "
+        "torch not imported), or int8 (oneDNN through torch); auto takes bf16, else int8, for runs long "
+        "enough to repay loading it.",
         choices=("auto", *ENGINES),
     )
 

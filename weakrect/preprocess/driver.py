@@ -47,9 +47,10 @@ log = logging.getLogger("weakrect")
 
 STAGES = ("decode", "sift", "match", "gms", "pose", "warp", "write")
 FEATURE_CHUNK = 4  # key frames per feature task
-# --matcher auto takes the int8 engine from this many candidate pairs per worker: its torch import
-# costs a worker about 2.7 s, and it saves about 24 ms a pair (make bench, 200 and 2,000 frames)
-INT8_MIN_PAIRS_PER_WORKER = 200
+# --matcher auto takes an accelerated engine from this many candidate pairs per worker. bf16 loads
+# torch's library without importing torch (about 0.25 s of a worker's CPU) and saves about 9 ms a
+# pair; int8 imports torch (about 1.5 s) and saves about as much (make bench)
+AUTO_MIN_PAIRS_PER_WORKER = {"bf16": 30, "int8": 200}
 
 
 @dataclass
@@ -276,21 +277,23 @@ def _choose_matcher(config: PreprocessConfig, pending_pairs: int) -> str:
     """The ratio-test engine of the whole run, decided here once, before any task runs; the manifest
     records it and every worker uses exactly it (a worker that cannot run it fails, never falls back).
 
-    An explicit ``int8`` that this machine cannot run is a MatcherUnavailableError; ``auto`` takes int8
-    only for runs long enough to repay loading torch and only where the engine works, else float32.
+    An explicit accelerated engine that this machine cannot run is a MatcherUnavailableError;
+    ``auto`` takes bf16, else int8, only for runs long enough to repay loading it and only where it
+    passes its self-test, else float32 (all give identical matches).
     """
-    from .matching import int8_engine, require_int8_engine
+    from .matching import engine, require_engine
 
     execution = config.execution
-    if execution.matcher == "int8":
-        require_int8_engine()
-        return "int8"
+    if execution.matcher in AUTO_MIN_PAIRS_PER_WORKER:
+        require_engine(execution.matcher)
+        return execution.matcher
     if execution.matcher != "auto":
         return execution.matcher
     jobs = execution.jobs
     workers = (os.cpu_count() or 1) if jobs == -1 else (1 if execution.backend == "dask" else jobs)
-    if pending_pairs >= INT8_MIN_PAIRS_PER_WORKER * workers and int8_engine() is not None:
-        return "int8"
+    for name, min_pairs in AUTO_MIN_PAIRS_PER_WORKER.items():
+        if pending_pairs >= min_pairs * workers and engine(name) is not None:
+            return name
     return "float32"
 
 

@@ -5,8 +5,11 @@ Keypoints are pixel coordinates in the (distorted) source frame, OpenCV conventi
 
 from __future__ import annotations
 
+import ctypes
+import importlib.util
 import platform
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import ClassVar
 
 import cv2
@@ -135,7 +138,7 @@ def extract_features(gray: np.ndarray, config: MatchingConfig) -> Features:
 _BLOCK_ROWS = 256  # rows of the score matrix computed at a time: a block stays in cache
 
 
-ENGINES = ("float32", "int8")
+ENGINES = ("float32", "bf16", "int8")
 
 
 def ratio_test_matches(f0: Features, f1: Features, ratio: float, engine: str = "float32") -> np.ndarray:
@@ -145,16 +148,17 @@ def ratio_test_matches(f0: Features, f1: Features, ratio: float, engine: str = "
     largest scores ``2 a.b - |b|^2``, found a block of rows at a time into one reused buffer that
     stays in cache. A match is kept when its nearest distance is below ``ratio`` times the second
     nearest (Lowe's test on distances). SIFT descriptors are whole numbers below 256, so every
-    product and partial sum is an integer below 2^24: both engines, ``float32`` (a BLAS product)
-    and ``int8`` (oneDNN's integer product through torch), give exactly the same matches. ``int8``
-    where that engine cannot run is a MatcherUnavailableError, never a silent float32.
+    product and partial sum is an integer below 2^24: every engine, ``float32`` (a BLAS product),
+    ``bf16`` (MKL's bf16 product, see :class:`_MKLBF16`) and ``int8`` (oneDNN's integer product
+    through torch), gives exactly the same matches. An accelerated engine that cannot run here is a
+    MatcherUnavailableError, never a silent float32.
     """
     if engine not in ENGINES:
         raise ValueError(f"unknown ratio-test engine {engine!r}; one of {', '.join(ENGINES)}")
     if len(f0) == 0 or len(f1) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    int8 = require_int8_engine() if engine == "int8" else None
-    nearest, best, second = (int8.nearest_two if int8 else _nearest_two_float32)(f0, f1)
+    nearest_two = _nearest_two_float32 if engine == "float32" else require_engine(engine).nearest_two
+    nearest, best, second = nearest_two(f0, f1)
     keep = np.maximum(best, 0.0) < (ratio * ratio) * np.maximum(second, 0.0)
     return np.column_stack([np.flatnonzero(keep), nearest[keep]]).astype(np.int64)
 
@@ -194,6 +198,144 @@ def _nearest_two_float32(f0: Features, f1: Features) -> tuple[np.ndarray, np.nda
     return nearest, f0.sq_norms - best, f0.sq_norms - second
 
 
+def _full_range_features(rows: int, seed: int) -> Features:
+    """Random whole-byte descriptors with the extremes (all 255, all 0) for the engines' self-tests."""
+    a = np.random.default_rng(seed).integers(0, 256, (rows, 128)).astype(np.float32)
+    a[0], a[1] = 255, 0
+    zeros = np.zeros(rows, np.float32)
+    return Features(np.zeros((rows, 2), np.float32), a, zeros, zeros, zeros, (1, 1))
+
+
+def _exact_scores(f0: Features, f1: Features) -> np.ndarray:
+    """``2 a.b - |b|^2`` in int64 arithmetic (what every engine must reproduce)."""
+    a, b = f0.descriptors.astype(np.int64), f1.descriptors.astype(np.int64)
+    return 2 * a @ b.T - (b**2).sum(1)[None, :]
+
+
+class _MKLBF16:
+    """The score product as MKL's bf16 x bf16 -> float32 GEMM (``cblas_gemm_bf16bf16f32``: AMX or
+    AVX-512 BF16 where the CPU has them), from the MKL that torch's CPU library carries, loaded with
+    ctypes: torch itself is never imported (0.2-0.3 s of CPU against its 1.3-1.5 s).
+
+    bf16 holds every whole number below 512 exactly, so the query ``2a`` and the reference ``b`` go
+    in unrounded; ``|b|^2 < 2^23`` does not fit one bf16, so it goes in as its three bytes (reference
+    rows 128-130) against query columns ``-2^16, -2^8, -1``. Every product and partial sum is a whole
+    number below 2^24, exact in the float32 accumulator: the scores are those of the float32 engine,
+    bit for bit (checked by ``self_test`` in every process before use). A frame whose descriptors are
+    not whole bytes (not OpenCV SIFT's) takes the float32 product.
+    """
+
+    BLOCK = 64  # rows a product: the float32 score block stays in L2 for the top-two passes
+    K = 144  # 128 descriptor bytes, |b|^2 as three bytes, zeros to a multiple of 16
+    _ROW_MAJOR, _NO_TRANS = 101, 111  # CBLAS_LAYOUT, CBLAS_TRANSPOSE
+
+    def __init__(self, gemm) -> None:
+        self.gemm = gemm
+
+    @classmethod
+    def load(cls) -> _MKLBF16:
+        """Bind the GEMM of torch's libtorch_cpu (OSError or AttributeError where there is none)."""
+        spec = importlib.util.find_spec("torch")  # locates the package without importing it
+        if spec is None or not spec.origin:
+            raise OSError("torch is not installed")
+        library = ctypes.CDLL(str(Path(spec.origin).parent / "lib" / "libtorch_cpu.so"))
+        gemm = library.cblas_gemm_bf16bf16f32  # AttributeError: a torch built without MKL
+        gemm.restype = None
+        gemm.argtypes = [ctypes.c_int] * 6 + [
+            ctypes.c_float,
+            ctypes.c_void_p,
+            ctypes.c_int,
+            ctypes.c_void_p,
+            ctypes.c_int,
+            ctypes.c_float,
+            ctypes.c_void_p,
+            ctypes.c_int,
+        ]
+        return cls(gemm)
+
+    @staticmethod
+    def _whole_bytes(f: Features) -> bool:
+        """Whether the descriptors are 128 whole numbers in [0, 255] (OpenCV SIFT's), which exactness needs."""
+        if "whole_bytes" not in f._prepared:
+            d = f.descriptors
+            f._prepared["whole_bytes"] = bool(
+                d.ndim == 2 and d.shape[1] == 128 and d.min() >= 0 and d.max() <= 255 and np.array_equal(d, np.rint(d))
+            )
+        return f._prepared["whole_bytes"]
+
+    @staticmethod
+    def _bf16(x: np.ndarray) -> np.ndarray:
+        """float32 holding whole numbers below 256 (or powers of two) -> bf16 bits (uint16), no rounding."""
+        return (np.ascontiguousarray(x, dtype=np.float32).view(np.uint32) >> 16).astype(np.uint16)
+
+    def _query(self, f: Features) -> np.ndarray | None:
+        if "bf16_query" not in f._prepared:
+            q = None
+            if self._whole_bytes(f):
+                q = np.zeros((len(f), self.K), dtype=np.float32)
+                np.multiply(f.descriptors, 2.0, out=q[:, :128])
+                q[:, 128:131] = (-65536.0, -256.0, -1.0)
+                q = self._bf16(q)
+            f._prepared["bf16_query"] = q
+        return f._prepared["bf16_query"]
+
+    def _reference(self, f: Features) -> np.ndarray | None:
+        if "bf16_reference" not in f._prepared:
+            r = None
+            if self._whole_bytes(f):
+                r = np.zeros((self.K, len(f)), dtype=np.float32)
+                r[:128] = f.descriptors.T
+                norms = f.sq_norms.astype(np.int64)  # whole numbers below 128 * 255^2 < 2^23
+                r[128], r[129], r[130] = norms >> 16, (norms >> 8) & 255, norms & 255
+                r = self._bf16(r)
+            f._prepared["bf16_reference"] = r
+        return f._prepared["bf16_reference"]
+
+    def _scores(self, q: np.ndarray, r: np.ndarray, s: int, e: int, out: np.ndarray) -> np.ndarray:
+        """Scores of query rows s:e against every reference column, into out[: e - s]."""
+        m = r.shape[1]
+        self.gemm(
+            self._ROW_MAJOR,
+            self._NO_TRANS,
+            self._NO_TRANS,
+            e - s,
+            m,
+            self.K,
+            1.0,
+            q.ctypes.data + s * q.strides[0],
+            self.K,
+            r.ctypes.data,
+            m,
+            0.0,
+            out.ctypes.data,
+            m,
+        )
+        return out[: e - s]
+
+    def nearest_two(self, f0: Features, f1: Features):
+        q, r = self._query(f0), self._reference(f1)
+        if q is None or r is None:
+            return _nearest_two_float32(f0, f1)
+        n = len(f0)
+        buf = np.empty((min(self.BLOCK, n), len(f1)), dtype=np.float32)
+        nearest, best, second = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n)
+        for s in range(0, n, self.BLOCK):
+            e = min(s + self.BLOCK, n)
+            _top_two(self._scores(q, r, s, e, buf), nearest[s:e], best[s:e], second[s:e])
+        return nearest, f0.sq_norms - best, f0.sq_norms - second
+
+    def self_test(self) -> bool:
+        """Bit-exact against int64 arithmetic on full-range descriptors, over ragged blocks."""
+        f0, f1 = _full_range_features(2 * self.BLOCK + 7, 0), _full_range_features(100, 1)
+        q, r = self._query(f0), self._reference(f1)
+        out = np.empty((len(f0), len(f1)), dtype=np.float32)
+        for s in range(0, len(f0), self.BLOCK):
+            e = min(s + self.BLOCK, len(f0))
+            out[s:e] = self._scores(q, r, s, e, np.empty((self.BLOCK, len(f1)), dtype=np.float32))
+        expected = _exact_scores(f0, f1)
+        return bool(np.array_equal(out.astype(np.int64), expected))
+
+
 class _OneDNNInt8:
     """The score product as oneDNN's u8 x s8 -> int32 matmul (AMX or VNNI), through torch.
 
@@ -209,6 +351,12 @@ class _OneDNNInt8:
     def __init__(self, torch) -> None:
         self.torch = torch
         self.ops = torch.ops.onednn
+
+    @classmethod
+    def load(cls) -> _OneDNNInt8:
+        import torch
+
+        return cls(torch)
 
     def _reference(self, f: Features):
         if "int8_reference" not in f._prepared:
@@ -275,50 +423,48 @@ class _OneDNNInt8:
 
     def self_test(self) -> bool:
         """Exact against int64 on full-range descriptors (catches int16 saturation of non-VNNI kernels)."""
-        rng = np.random.default_rng(0)
-        a = rng.integers(0, 256, (_BLOCK_ROWS, 128)).astype(np.float32)
-        b = rng.integers(0, 256, (100, 128)).astype(np.float32)
-        a[0], b[0], b[1] = 255, 255, 0
-        f0 = Features(np.zeros((len(a), 2), np.float32), a, *(np.zeros(len(a), np.float32),) * 3, (1, 1))
-        f1 = Features(np.zeros((len(b), 2), np.float32), b, *(np.zeros(len(b), np.float32),) * 3, (1, 1))
+        f0, f1 = _full_range_features(_BLOCK_ROWS, 0), _full_range_features(100, 1)
         q, _ = self._query(f0)
-        got = self.scores(q, self._reference(f1), 0, self.torch.empty((_BLOCK_ROWS, 128)))[:, : len(b)]
-        ai, bi = a.astype(np.int64), b.astype(np.int64)
-        expected = 2 * ai @ (bi - 128).T - (bi**2).sum(1)[None, :]
+        got = self.scores(q, self._reference(f1), 0, self.torch.empty((_BLOCK_ROWS, 128)))[:, : len(f1)]
+        # the product leaves out the per-row constant 256 sum(a) (see the class)
+        expected = _exact_scores(f0, f1) - 256 * f0.descriptors.astype(np.int64).sum(1)[:, None]
         return bool(np.array_equal(got.astype(np.int64), expected)) and np.array_equal(got, expected.astype(np.float32))
 
 
-_ENGINE: list = []  # [engine or None, why None], decided once per process
+_LOADERS = {
+    "bf16": (_MKLBF16, "MKL's bf16 product from torch's library"),
+    "int8": (_OneDNNInt8, "torch's oneDNN int8 product"),
+}
+_ENGINES: dict[str, tuple] = {}  # name: (engine or None, why None), decided once per process
 
 
-def int8_engine() -> _OneDNNInt8 | None:
-    """oneDNN's exact int8 product when torch offers it and it passes its self-test, else None (see
-    :func:`require_int8_engine` for a caller that asked for it)."""
-    if not _ENGINE:
-        engine, why = None, None
+def engine(name: str) -> _MKLBF16 | _OneDNNInt8 | None:
+    """The accelerated ratio-test engine ``name`` (``bf16`` or ``int8``) when it loads here and passes
+    its exactness self-test, else None (see :func:`require_engine` for a caller that asked for it)."""
+    if name not in _ENGINES:
+        cls, what = _LOADERS[name]
+        found, why = None, None
         try:
-            import torch
-
-            candidate = _OneDNNInt8(torch)
+            candidate = cls.load()
             if candidate.self_test():
-                engine = candidate
+                found = candidate
             else:
-                why = "torch's oneDNN int8 product failed its exactness self-test on this CPU"
-        except Exception as exc:  # no torch, no oneDNN int8 kernels, or an API that moved
-            why = f"torch's oneDNN int8 product is not available ({type(exc).__name__}: {exc})"
-        _ENGINE[:] = [engine, why]
-    return _ENGINE[0]
+                why = f"{what} failed its exactness self-test on this CPU"
+        except Exception as exc:  # no torch, a build without the kernels, or an API that moved
+            why = f"{what} is not available ({type(exc).__name__}: {exc})"
+        _ENGINES[name] = (found, why)
+    return _ENGINES[name][0]
 
 
-def require_int8_engine() -> _OneDNNInt8:
-    """:func:`int8_engine`, or MatcherUnavailableError saying why it cannot run in this process."""
-    engine = int8_engine()
-    if engine is None:
-        why = _ENGINE[1] if len(_ENGINE) > 1 and _ENGINE[1] else "the int8 engine is not available"
+def require_engine(name: str) -> _MKLBF16 | _OneDNNInt8:
+    """:func:`engine`, or MatcherUnavailableError saying why it cannot run in this process."""
+    found = engine(name)
+    if found is None:
         raise MatcherUnavailableError(
-            f"--matcher int8: {why} (on {platform.node()}); use --matcher float32 (identical output) or auto"
+            f"--matcher {name}: {_ENGINES[name][1]} (on {platform.node()}); "
+            "use --matcher float32 (identical output) or auto"
         )
-    return engine
+    return found
 
 
 def gms_filter(f0: Features, f1: Features, matches: np.ndarray, config: MatchingConfig) -> np.ndarray:

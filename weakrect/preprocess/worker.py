@@ -65,10 +65,10 @@ def _pair_seed(sequence: str, frame0: str, frame1: str) -> int:
 
 def run_task(task: UnitTask | FeatureTask) -> dict[str, Any]:
     """Run one task of the stream (what the backends execute)."""
-    if task.matcher == "int8":
-        # Load torch with a worker's first task, whatever it is: loky takes a worker's memory after
-        # its first task as the reference, and restarts a worker that grows 300 MB past it.
-        matching.int8_engine()
+    if task.matcher != "float32":
+        # Load the engine with a worker's first task, whatever it is: loky takes a worker's memory
+        # after its first task as the reference, and restarts a worker that grows 300 MB past it.
+        matching.engine(task.matcher)
     return run_features(task) if isinstance(task, FeatureTask) else run_unit(task)
 
 

@@ -62,6 +62,14 @@ class ModelConfig:
         "a torchvision ResNet-18 state-dict file.",
         metavar="auto|imagenet|none|FILE",
     )
+    pose_scale: float = setting(
+        0.01,
+        "Factor on the pose network's output (radians and translation units); the references' 0.01 makes a "
+        "5 deg turn a raw output of about 9.",
+    )
+
+    def validate(self) -> None:
+        check(self, "pose_scale", self.pose_scale > 0, "must be positive")
 
 
 @dataclass(frozen=True)

@@ -274,7 +274,8 @@ def motion_agreement(
     from .trainer import SCDepth
 
     ckpt = load_checkpoint(resolve_checkpoint(run_or_checkpoint))
-    model = SCDepth(arn=checkpoint_config(ckpt).model.arn)
+    recorded = checkpoint_config(ckpt).model
+    model = SCDepth(arn=recorded.arn, pose_scale=recorded.pose_scale)
     model.load_state_dict(checkpoint_weights(ckpt))
     dev = resolve_device(device)
     model.to(dev).eval()

@@ -132,8 +132,8 @@ class _PairRegressor(nn.Module):
 class PoseResNet(_PairRegressor):
     """(B, 3, H, W) x 2 -> (B, 6) pose of camera 0 in camera 1: (tx, ty, tz, rx, ry, rz)."""
 
-    def __init__(self):
-        super().__init__(6, POSE_SCALE)
+    def __init__(self, scale: float = POSE_SCALE):
+        super().__init__(6, scale)
 
 
 class RotationNet(_PairRegressor):

@@ -42,7 +42,7 @@ from . import losses
 from .config import DEFAULT_EPOCHS, TrainConfig, build_config, sectioned
 from .data import IMAGE_MEAN, IMAGE_STD, Augmentation, PairDataset, make_loader
 from .geometry import euler2mat, pose_vec2mat, rotation_warp, scale_intrinsics
-from .networks import DispResNet, PoseResNet, RotationNet, init_from_imagenet
+from .networks import POSE_SCALE, DispResNet, PoseResNet, RotationNet, init_from_imagenet
 from .precision import autocast, resolve_precision
 from .pretrained import encoder_weights
 
@@ -75,10 +75,10 @@ class TrainResult:
 class SCDepth(nn.Module):
     """The networks of a run: depth, pose and (with ARN) rotation."""
 
-    def __init__(self, arn: bool = False):
+    def __init__(self, arn: bool = False, pose_scale: float = POSE_SCALE):
         super().__init__()
         self.depth_net = DispResNet()
-        self.pose_net = PoseResNet()
+        self.pose_net = PoseResNet(pose_scale)
         self.rotation_net = RotationNet() if arn else None
 
 
@@ -347,7 +347,7 @@ def _train(
     total = cfg.optim.steps or math.ceil((cfg.optim.epochs or DEFAULT_EPOCHS) * len(train_set) / cfg.data.batch_size)
 
     torch.manual_seed(cfg.optim.seed)
-    model = SCDepth(cfg.model.arn)
+    model = SCDepth(cfg.model.arn, cfg.model.pose_scale)
     start = 0
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
