@@ -48,8 +48,9 @@ log = logging.getLogger("weakrect")
 STAGES = ("decode", "sift", "match", "gms", "pose", "warp", "write")
 FEATURE_CHUNK = 4  # key frames per feature task
 # --matcher auto takes an accelerated engine from this many candidate pairs per worker. bf16 loads
-# torch's library without importing torch (about 0.25 s of a worker's CPU) and saves about 9 ms a
-# pair; int8 imports torch (about 1.5 s) and saves about as much (make bench)
+# torch's library without importing torch (about 0.25 s of a worker's CPU) and saves about 11 ms a
+# pair; int8 imports torch (about 1.5 s a worker, as much again in this process for its self-test)
+# and saves about 14 ms (bench/matchers.py: bf16 the faster on 200 to 2,000 frames)
 AUTO_MIN_PAIRS_PER_WORKER = {"bf16": 30, "int8": 200}
 
 
