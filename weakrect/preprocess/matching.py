@@ -76,13 +76,20 @@ class Features:
         return self._keypoints
 
 
+def whole_bytes(descriptors: np.ndarray) -> bool:
+    """Whether descriptors are whole numbers in [0, 255] (OpenCV SIFT's; empty counts): what lets the
+    cache store them as uint8 and the accelerated engines compute exactly."""
+    d = descriptors
+    return d.size == 0 or bool(d.min() >= 0 and d.max() <= 255 and np.array_equal(d, np.rint(d)))
+
+
 def save_features(path, features: Features) -> None:
     """Write features to an .npz atomically (descriptors as uint8 when they are whole bytes, as SIFT's are).
 
     Two workers may write the same frame's features at once (the same content): each writes its own
     temporary file."""
     d = features.descriptors
-    exact = d.size == 0 or (d.min() >= 0 and d.max() <= 255 and np.array_equal(d, np.round(d)))
+    exact = whole_bytes(d)
     with atomic.atomic_path(path, unique=True, durable=False) as tmp, open(tmp, "wb") as fh:
         np.savez(
             fh,
@@ -173,6 +180,17 @@ def _top_two(scores: np.ndarray, nearest: np.ndarray, best: np.ndarray, second: 
     second[:] = scores[rows, np.argmax(scores, axis=1)]
 
 
+def _blocked_top_two(n: int, block: int, scores) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest index, best and second-best score per row of an n-row score matrix that
+    ``scores(s, e)`` computes ``block`` rows at a time (returning rows s:e, a view of the caller's
+    reused buffer)."""
+    nearest, best, second = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n)
+    for s in range(0, n, block):
+        e = min(s + block, n)
+        _top_two(scores(s, e), nearest[s:e], best[s:e], second[s:e])
+    return nearest, best, second
+
+
 def _nearest_two_float32(f0: Features, f1: Features) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest index and the two smallest squared distances per row, one float32 product of
     ``[2a, -1]`` with ``[b; |b|^2]`` per block."""
@@ -187,14 +205,8 @@ def _nearest_two_float32(f0: Features, f1: Features) -> tuple[np.ndarray, np.nda
         r[-1] = f1.sq_norms
         f1._prepared["f32_reference"] = r
     q, r = f0._prepared["f32_query"], f1._prepared["f32_reference"]
-    n = len(f0)
-    buf = np.empty((min(_BLOCK_ROWS, n), len(f1)), dtype=np.float32)
-    nearest, best, second = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n)
-    for s in range(0, n, _BLOCK_ROWS):
-        e = min(s + _BLOCK_ROWS, n)
-        scores = buf[: e - s]
-        np.matmul(q[s:e], r, out=scores)
-        _top_two(scores, nearest[s:e], best[s:e], second[s:e])
+    buf = np.empty((min(_BLOCK_ROWS, len(f0)), len(f1)), dtype=np.float32)
+    nearest, best, second = _blocked_top_two(len(f0), _BLOCK_ROWS, lambda s, e: np.matmul(q[s:e], r, out=buf[: e - s]))
     return nearest, f0.sq_norms - best, f0.sq_norms - second
 
 
@@ -258,14 +270,13 @@ class _MKLBF16:
         """Whether the descriptors are 128 whole numbers in [0, 255] (OpenCV SIFT's), which exactness needs."""
         if "whole_bytes" not in f._prepared:
             d = f.descriptors
-            f._prepared["whole_bytes"] = bool(
-                d.ndim == 2 and d.shape[1] == 128 and d.min() >= 0 and d.max() <= 255 and np.array_equal(d, np.rint(d))
-            )
+            f._prepared["whole_bytes"] = d.ndim == 2 and d.shape[1] == 128 and whole_bytes(d)
         return f._prepared["whole_bytes"]
 
     @staticmethod
     def _bf16(x: np.ndarray) -> np.ndarray:
-        """float32 holding whole numbers below 256 (or powers of two) -> bf16 bits (uint16), no rounding."""
+        """float32 -> bf16 bits (uint16) by truncation; exact for the values used here (whole numbers
+        below 512, and -2^16, -2^8, -1), each of which has at most 8 significant bits."""
         return (np.ascontiguousarray(x, dtype=np.float32).view(np.uint32) >> 16).astype(np.uint16)
 
     def _query(self, f: Features) -> np.ndarray | None:
@@ -316,12 +327,8 @@ class _MKLBF16:
         q, r = self._query(f0), self._reference(f1)
         if q is None or r is None:
             return _nearest_two_float32(f0, f1)
-        n = len(f0)
-        buf = np.empty((min(self.BLOCK, n), len(f1)), dtype=np.float32)
-        nearest, best, second = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n)
-        for s in range(0, n, self.BLOCK):
-            e = min(s + self.BLOCK, n)
-            _top_two(self._scores(q, r, s, e, buf), nearest[s:e], best[s:e], second[s:e])
+        buf = np.empty((min(self.BLOCK, len(f0)), len(f1)), dtype=np.float32)
+        nearest, best, second = _blocked_top_two(len(f0), self.BLOCK, lambda s, e: self._scores(q, r, s, e, buf))
         return nearest, f0.sq_norms - best, f0.sq_norms - second
 
     def self_test(self) -> bool:
@@ -412,11 +419,9 @@ class _OneDNNInt8:
         reference = self._reference(f1)
         n = len(f0)
         out = self.torch.empty((_BLOCK_ROWS, len(reference[1])), dtype=self.torch.float32)
-        nearest, best, second = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n)
-        for s in range(0, n, _BLOCK_ROWS):
-            e = min(s + _BLOCK_ROWS, n)
-            scores = self.scores(q, reference, s, out)[: e - s]
-            _top_two(scores, nearest[s:e], best[s:e], second[s:e])
+        nearest, best, second = _blocked_top_two(
+            n, _BLOCK_ROWS, lambda s, e: self.scores(q, reference, s, out)[: e - s]
+        )
         best += offset[:n]
         second += offset[:n]
         return nearest, f0.sq_norms - best, f0.sq_norms - second
