@@ -78,6 +78,18 @@ def test_import_weakrect_is_light_and_lists_the_api():
         weakrect.no_such_function  # noqa: B018
 
 
+def test_a_preprocess_worker_imports_neither_scipy_nor_torch():
+    # each worker process pays its imports before its first task (scipy's sparse graphs were 0.3 s)
+    code = (
+        "import sys\n"
+        "from weakrect.preprocess.worker import run_task\n"
+        "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'torch', 'matplotlib'})\n"
+        "assert not heavy, heavy\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+
+
 # --- estimate_relative_pose ------------------------------------------------------------------------
 
 

@@ -80,6 +80,20 @@ def test_averaging_weights_follow_the_evidence():
         assert np.mean([errors[e] for e in heavy]) < 0.5 * np.mean([errors[e] for e in light])
 
 
+def test_components_match_scipys_labels_on_random_graphs():
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    rng = np.random.default_rng(4)
+    for num_keys, num_edges in [(1, 0), (7, 0), (30, 12), (200, 150), (500, 2000)]:
+        edges = rng.integers(0, num_keys, size=(num_edges, 2))
+        adjacency = coo_matrix((np.ones(num_edges), (edges[:, 0], edges[:, 1])), shape=(num_keys, num_keys))
+        count, labels = graph._components(num_keys, edges)
+        want_count, want_labels = connected_components(adjacency, directed=False)
+        assert count == want_count
+        np.testing.assert_array_equal(labels, want_labels)
+
+
 def test_components_are_averaged_apart_and_never_mixed():
     rng = np.random.default_rng(1)
     truth = _walk(12, rng)
