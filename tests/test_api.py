@@ -60,6 +60,12 @@ def two_view(seed: int, n: int = 300) -> dict:
 # --- import weakrect -----------------------------------------------------------------------------
 
 
+def _fresh_python(code: str) -> None:
+    """Run ``code`` in a fresh interpreter (nothing imported yet); its assertions must hold."""
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+
+
 def test_import_weakrect_is_light_and_lists_the_api():
     code = (
         "import sys, weakrect\n"
@@ -69,8 +75,7 @@ def test_import_weakrect_is_light_and_lists_the_api():
         "weakrect.PairDataset\n"
         "assert 'torch' in sys.modules\n"
     )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
+    _fresh_python(code)
     api = {"estimate_relative_pose", "open_dataset", "PairDataset", "RelativePose", "WeakrectDataset"}
     assert api <= set(weakrect.__all__) and api <= set(dir(weakrect))
     assert weakrect.PairDataset is __import__("weakrect.train.data", fromlist=["PairDataset"]).PairDataset
@@ -80,14 +85,12 @@ def test_import_weakrect_is_light_and_lists_the_api():
 
 def test_a_preprocess_worker_imports_neither_scipy_nor_torch():
     # each worker process pays its imports before its first task (scipy's sparse graphs were 0.3 s)
-    code = (
+    _fresh_python(
         "import sys\n"
         "from weakrect.preprocess.worker import run_task\n"
         "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'torch', 'matplotlib'})\n"
         "assert not heavy, heavy\n"
     )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
 
 
 # --- estimate_relative_pose ------------------------------------------------------------------------
