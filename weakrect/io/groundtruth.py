@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..errors import DatasetError, InputError
 from ..geometry import relative_pose
@@ -67,6 +66,8 @@ def read_tum_trajectory(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray
     rows = _numeric_rows(path, 8)
     T = np.tile(np.eye(4), (len(rows), 1, 1))
     if len(rows):
+        from scipy.spatial.transform import Rotation  # here: scipy's import is 0.2 s of every CLI start
+
         T[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()  # scipy: scalar-last (x, y, z, w)
         T[:, :3, 3] = rows[:, 1:4]
     return rows[:, 0].copy(), T
