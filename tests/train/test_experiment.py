@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -146,3 +147,24 @@ def test_the_command_passes_set_to_every_arm_and_refuses_unknown_settings(tmp_pa
     assert seen["extra"] == {"loss": {"num_scales": 4}}, result.output
     bad = runner.invoke(main, ["experiment", str(tmp_path / "out"), "--set", "loss.nope=1"])
     assert bad.exit_code == 2 and "[loss] has no setting 'nope'" in bad.output
+
+
+def test_the_7scenes_example_splits_the_excerpt_by_links(seven_scenes, tmp_path):
+    import importlib.util
+
+    from weakrect.io.sequences import discover_sequences
+
+    path = Path(__file__).resolve().parents[2] / "examples" / "experiment_7scenes.py"
+    spec = importlib.util.spec_from_file_location("experiment_7scenes", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    assert example.DATA.resolve() == seven_scenes.resolve()
+    train, heldout = example.link_split(tmp_path)
+    assert example.link_split(tmp_path) == (train, heldout)  # a rerun finds its links
+    (seq,) = discover_sequences(train)
+    assert len(seq.frames) == 120
+    assert seq.frames[0].startswith("frame-000000.") and seq.frames[-1].startswith("frame-000119.")
+    held = sorted(p.name for p in heldout.glob("*.color.jpg"))
+    assert held[0] == "frame-000120.color.jpg" and held[-1] == "frame-000149.color.jpg" and len(held) == 30
+    linked = list((train / "seq-01").iterdir()) + list(heldout.iterdir())
+    assert all(p.is_symlink() and p.resolve().parent == seven_scenes.resolve() for p in linked)  # nothing copied
