@@ -337,10 +337,8 @@ class _MKLBF16:
         q, r = self._query(f0), self._reference(f1)
         out = np.empty((len(f0), len(f1)), dtype=np.float32)
         for s in range(0, len(f0), self.BLOCK):
-            e = min(s + self.BLOCK, len(f0))
-            out[s:e] = self._scores(q, r, s, e, np.empty((self.BLOCK, len(f1)), dtype=np.float32))
-        expected = _exact_scores(f0, f1)
-        return bool(np.array_equal(out.astype(np.int64), expected))
+            self._scores(q, r, s, min(s + self.BLOCK, len(f0)), out[s:])  # rows s:e, in place
+        return bool(np.array_equal(out.astype(np.int64), _exact_scores(f0, f1)))
 
 
 class _OneDNNInt8:

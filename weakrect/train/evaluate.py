@@ -274,8 +274,7 @@ def motion_agreement(
     from .trainer import SCDepth
 
     ckpt = load_checkpoint(resolve_checkpoint(run_or_checkpoint))
-    recorded = checkpoint_config(ckpt).model
-    model = SCDepth(arn=recorded.arn, pose_scale=recorded.pose_scale)
+    model = SCDepth.from_config(checkpoint_config(ckpt).model)
     model.load_state_dict(checkpoint_weights(ckpt))
     dev = resolve_device(device)
     model.to(dev).eval()

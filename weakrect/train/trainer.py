@@ -39,7 +39,7 @@ from ..dataset.split import split_pairs
 from ..errors import ConfigError, InputError, WeakrectError
 from ..io import atomic
 from . import losses
-from .config import DEFAULT_EPOCHS, TrainConfig, build_config, sectioned
+from .config import DEFAULT_EPOCHS, ModelConfig, TrainConfig, build_config, sectioned
 from .data import IMAGE_MEAN, IMAGE_STD, Augmentation, PairDataset, make_loader
 from .geometry import euler2mat, pose_vec2mat, rotation_warp, scale_intrinsics
 from .networks import POSE_SCALE, DispResNet, PoseResNet, RotationNet, init_from_imagenet
@@ -80,6 +80,11 @@ class SCDepth(nn.Module):
         self.depth_net = DispResNet()
         self.pose_net = PoseResNet(pose_scale)
         self.rotation_net = RotationNet() if arn else None
+
+    @classmethod
+    def from_config(cls, model: ModelConfig) -> SCDepth:
+        """The networks a run's ``[model]`` settings describe (training, and reading its checkpoint back)."""
+        return cls(model.arn, model.pose_scale)
 
 
 def resolve_device(name: str | None) -> torch.device:
@@ -347,7 +352,7 @@ def _train(
     total = cfg.optim.steps or math.ceil((cfg.optim.epochs or DEFAULT_EPOCHS) * len(train_set) / cfg.data.batch_size)
 
     torch.manual_seed(cfg.optim.seed)
-    model = SCDepth(cfg.model.arn, cfg.model.pose_scale)
+    model = SCDepth.from_config(cfg.model)
     start = 0
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
