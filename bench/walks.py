@@ -16,7 +16,9 @@ each into ``OUT/<variant>``:
 
 For each run it prints the held-out AbsRel against a constant depth's, the held-out disparity's
 correlation with the truth (right structure, flat or inverted), the depth's spread, the yaw the pose
-network reproduces, and ``yaw_sideways_agreement`` of the trained-on dataset's estimated poses.
+network reproduces, its translation's concentration (1: the same direction for every pair; the
+pairs' own beside it) and correlation with the pairs' sideways (x) and vertical (y) motion, and
+``yaw_sideways_agreement`` of the trained-on dataset's estimated poses.
 Writes ``OUT/walks.json``.
 """
 
@@ -74,10 +76,16 @@ def main(argv: list[str] | None = None) -> int:
                     "depth_spread": motion["depth"]["spread"],
                     "yaw_gain": motion["pose_rotation"]["y"]["gain"],
                     "translation_agree": motion["translation"]["agree"],
+                    # 1: the same direction for every pair (the pairs' own beside it)
+                    "translation_concentration": motion["translation"]["concentration"],
+                    "pairs_concentration": motion["translation"]["target_concentration"],
+                    "sideways_corr": motion["translation"]["corr"]["x"],
+                    "vertical_corr": motion["translation"]["corr"]["y"],
                 }
             )
     print()
     head = ["variant", "arm", "seed", "pairs", "turn/side", "AbsRel", "constant", "disp corr", "spread", "yaw gain"]
+    head += ["t conc (pairs)", "t corr x", "t corr y"]
     print(" | ".join(head))
 
     def fmt(v: float | None, spec: str) -> str:
@@ -97,6 +105,9 @@ def main(argv: list[str] | None = None) -> int:
                     fmt(row["disparity_corr"], "+.3f"),
                     f"{row['depth_spread']:.3f}",
                     fmt(row["yaw_gain"], ".2f"),
+                    f"{row['translation_concentration']:.2f} ({row['pairs_concentration']:.2f})",
+                    fmt(row["sideways_corr"], "+.2f"),
+                    fmt(row["vertical_corr"], "+.2f"),
                 ]
             )
         )

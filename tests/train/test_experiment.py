@@ -60,6 +60,10 @@ def test_every_arm_trains_on_the_same_pairs_and_is_scored(experiment):
     assert {"rectified_beats_raw_every_seed", "gap_abs_rel", "seed_spread_abs_rel"} <= set(summary["verdict"])
     assert (out / "results.png").stat().st_size > 10_000
     assert json.loads((out / "results.json").read_text())["summary"] == summary
+    assert 0 < summary["pairs_concentration"] <= 1
+    for arm in summary["arms"].values():
+        assert 0 <= arm["translation_concentration"] <= 1 + 1e-9
+        assert arm["sideways_corr"] is None or -1 <= arm["sideways_corr"] <= 1
 
 
 def test_the_pairs_coupling_and_the_depth_structure_are_recorded(experiment):
@@ -100,6 +104,12 @@ def test_a_rerun_keeps_the_finished_runs(experiment):
     again = run_comparison(out, TINY)
     assert again["runs"] == results["runs"]
     assert {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/model.pt")} == stamps
+    # and so do runs whose motion figures lack the translation's concentration (added later)
+    stored = json.loads((out / "results.json").read_text())
+    for run in stored["runs"]:
+        del run["motion"]["translation"]["concentration"]
+    (out / "results.json").write_text(json.dumps(stored))
+    assert run_comparison(out, TINY)["runs"] == results["runs"]
     # another choice of arms with the same training settings reuses their runs too
     fewer = run_comparison(out, replace(TINY, arms=("rectified",)))
     assert fewer["runs"] == [r for r in results["runs"] if r["arm"] == "rectified"]
@@ -185,6 +195,10 @@ def test_motion_agreement_scores_the_pose_network_against_the_pairs(experiment, 
     assert yaw["predicted_deg"] == pytest.approx(yaw["target_deg"], rel=1e-4)
     assert scored["translation"]["agree"] == (1.0 if sign > 0 else 0.0)
     assert scored["translation"]["mean_cos"] == pytest.approx(sign, abs=1e-5)
+    moved = scored["translation"]
+    assert moved["concentration"] == pytest.approx(moved["target_concentration"], abs=1e-5)
+    assert all(c == pytest.approx(sign, abs=1e-4) for c in moved["corr"].values() if c is not None)
+    assert moved["corr"]["x"] is not None  # the walk moves sideways, by various amounts
     assert motion_agreement(out / "runs" / "raw-seed0", dataset, max_pairs=5)["num_pairs"] == 5
 
 

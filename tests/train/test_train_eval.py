@@ -7,6 +7,7 @@ import pytest
 from weakrect.errors import InputError
 from weakrect.train.evaluate import (
     PROTOCOLS,
+    _translation_figures,
     crop_mask,
     depth_metrics,
     disparity_correlation,
@@ -43,6 +44,29 @@ def test_disparity_correlation_tells_right_flat_and_inverted_depth():
     assert disparity_correlation(np.full_like(gt, 2.0), gt) is None  # flat: no structure to correlate
     mask = np.zeros(gt.shape, bool)
     assert disparity_correlation(gt, gt, mask=mask) is None
+
+
+def test_translation_figures_tell_a_constant_direction_from_one_that_follows_the_pairs():
+    # unit translations of a walk that mostly moves to one side (as the rendered walk's pairs do)
+    rng = np.random.default_rng(0)
+    target = np.column_stack(
+        [-1.0 + 0.4 * rng.normal(size=200), 0.2 * rng.normal(size=200), 0.5 * rng.normal(size=200)]
+    )
+    target /= np.linalg.norm(target, axis=1, keepdims=True)
+    followed = _translation_figures(target, 0.01 * target)  # any scale
+    assert followed["agree"] == 1.0 and followed["mean_cos"] == pytest.approx(1.0)
+    assert followed["concentration"] == pytest.approx(followed["target_concentration"])
+    assert 0.5 < followed["target_concentration"] < 0.95
+    assert all(c == pytest.approx(1.0) for c in followed["corr"].values())
+    # the same direction for every pair: concentration 1, no correlation, agreement by the targets' spread
+    constant = _translation_figures(target, np.tile([0.0, 0.0, 0.01], (200, 1)))  # straight ahead
+    assert constant["concentration"] == pytest.approx(1.0) and set(constant["corr"].values()) == {None}
+    assert 0.35 < constant["agree"] < 0.65 and abs(constant["mean_cos"]) < 0.1
+    # the sideways component reversed: anti-correlated on x only
+    mirrored = _translation_figures(target, target * [-1.0, 1.0, 1.0])
+    assert mirrored["corr"]["x"] == pytest.approx(-1.0)
+    assert mirrored["corr"]["y"] == pytest.approx(1.0) and mirrored["corr"]["z"] == pytest.approx(1.0)
+    assert mirrored["agree"] < 0.2
 
 
 def test_metrics_by_hand():

@@ -223,6 +223,12 @@ def test_train_and_eval_commands(synth, trained, tmp_path):
     motion = json.loads(out.read_text())["motion"]
     assert motion["num_pairs"] == synth["num_pairs"] and 0 <= motion["translation"]["agree"] <= 1
     assert "predicted translation within 90 deg" in result.output and "yaw" not in motion["pose_rotation"]
+    assert 0 <= motion["translation"]["concentration"] <= 1 + 1e-9 and set(motion["translation"]["corr"]) == {
+        "x",
+        "y",
+        "z",
+    }
+    assert "predicted directions' concentration" in result.output
     bad = runner.invoke(main, ["eval", str(trained[0]), str(synth["frames"]), "--pairs", str(tmp_path)])
     assert bad.exit_code == 2 and "is not a weakrect dataset" in bad.output, bad.output
     help_text = runner.invoke(train_command, ["--help"], terminal_width=240).output

@@ -228,6 +228,12 @@ def _print_motion(motion: dict[str, Any]) -> None:
         f"motion on {motion['num_pairs']} stored pairs: predicted translation within 90 deg of the pair's in "
         f"{moved['agree']:.0%} (mean cosine {moved['mean_cos']:+.2f})"
     )
+    if "concentration" in moved:
+        corr = ", ".join(f"{a} {'-' if c is None else f'{c:+.2f}'}" for a, c in moved["corr"].items())
+        ui.echo(
+            f"  predicted directions' concentration {moved['concentration']:.2f} (1: the same direction for every "
+            f"pair; the pairs' own {moved['target_concentration']:.2f}); correlation with the pairs' per axis: {corr}"
+        )
     t = ui.table(["network", "axis", "pair turns (deg)", "predicted (deg)", "gain", "corr"])
     for name, key in (("pose", "pose_rotation"), ("ARN", "arn_rotation")):
         for axis, f in motion.get(key, {}).items():
@@ -356,20 +362,37 @@ def experiment_command(
     finally:
         bar.close()
     summary = results["summary"]
-    t = ui.table(["arm", "abs_rel", "range", "a1", "depth corr", "t agree", "steps/s"])
+    t = ui.table(["arm", "abs_rel", "range", "a1", "depth corr", "t agree", "t conc", "t corr x", "steps/s"])
     for arm, a in summary["arms"].items():
         rng = f"{a['abs_rel']['min']:.4f}-{a['abs_rel']['max']:.4f}"
         agree = "" if a.get("translation_agree") is None else f"{a['translation_agree']:.0%}"
         corr = "" if a.get("disparity_corr") is None else f"{a['disparity_corr']:+.2f}"
+        conc = "" if a.get("translation_concentration") is None else f"{a['translation_concentration']:.2f}"
+        side = "" if a.get("sideways_corr") is None else f"{a['sideways_corr']:+.2f}"
         ui.add_row(
             t,
-            [arm, f"{a['abs_rel']['mean']:.4f}", rng, f"{a['a1']['mean']:.3f}", corr, agree, f"{a['steps_per_s']:.2f}"],
+            [
+                arm,
+                f"{a['abs_rel']['mean']:.4f}",
+                rng,
+                f"{a['a1']['mean']:.3f}",
+                corr,
+                agree,
+                conc,
+                side,
+                f"{a['steps_per_s']:.2f}",
+            ],
         )
     const = summary["constant_depth"]
-    ui.add_row(t, ["constant", f"{const['abs_rel']:.4f}", "", f"{const['a1']:.3f}", "", "", ""], style="dim")
+    ui.add_row(t, ["constant", f"{const['abs_rel']:.4f}", "", f"{const['a1']:.3f}", "", "", "", "", ""], style="dim")
     ui.print_table(t)
     for key, value in summary["verdict"].items():
         ui.echo(f"{key}: {value}")
     ui.echo("depth corr: held-out disparity against the truth's (1 right, 0 flat, negative: near things put far)")
     ui.echo("t agree: share of training pairs whose translation the pose network points within 90 deg of the pair's")
+    if summary.get("pairs_concentration") is not None:
+        ui.echo(
+            "t conc: concentration of those directions (1: the same for every pair; the pairs' own "
+            f"{summary['pairs_concentration']:.2f}); t corr x: their correlation with the pairs' sideways motion"
+        )
     ui.echo(f"wrote {out}/results.json and {out}/results.png")

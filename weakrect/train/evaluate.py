@@ -270,6 +270,33 @@ def _axis_figures(target: np.ndarray, predicted: np.ndarray) -> dict[str, dict[s
     return out
 
 
+def _translation_figures(target: np.ndarray, predicted: np.ndarray) -> dict[str, Any]:
+    """Predicted against target translations (N, 3), compared as directions (their scales differ).
+
+    ``agree``: share of pairs whose predicted direction lies within 90 deg of the target's;
+    ``mean_cos``: mean cosine between the two; ``concentration``: length of the mean of the predicted
+    unit directions (1 when the network gives every pair the same direction, near 0 when they spread
+    evenly) and ``target_concentration`` the targets' own, so that a constant prediction shows as a
+    concentration of 1 beside a lower target's, whatever ``agree`` says; ``corr``: per camera axis,
+    the correlation of the predicted and target unit directions' components over the pairs (None
+    where either does not vary).
+    """
+    unit = [v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12) for v in (target, predicted)]
+    cos = (unit[0] * unit[1]).sum(1)
+    corr = {}
+    for i, axis in enumerate(AXES):
+        g, p = unit[0][:, i], unit[1][:, i]
+        varies = len(g) > 1 and g.std() > 1e-9 and p.std() > 1e-9
+        corr[axis] = float(np.corrcoef(g, p)[0, 1]) if varies else None
+    return {
+        "agree": float(np.mean(cos > 0)),
+        "mean_cos": float(np.mean(cos)),
+        "concentration": float(np.linalg.norm(unit[1].mean(0))),
+        "target_concentration": float(np.linalg.norm(unit[0].mean(0))),
+        "corr": corr,
+    }
+
+
 @torch.no_grad()
 def motion_agreement(
     run_or_checkpoint: str | os.PathLike,
@@ -293,7 +320,9 @@ def motion_agreement(
 
     Returns ``num_pairs``; ``pose_rotation`` (per camera axis x, y, z: ``target_deg``,
     ``predicted_deg``, ``gain``, ``corr``, see ``_axis_figures``); ``translation``: ``agree`` (share
-    of pairs whose predicted direction is within 90 deg of the target's) and ``mean_cos``; with the
+    of pairs whose predicted direction is within 90 deg of the target's), ``mean_cos``,
+    ``concentration`` and ``target_concentration`` (does it give every pair the same direction?)
+    and per-axis ``corr`` (see ``_translation_figures``); with the
     ARN, ``arn_rotation`` as ``pose_rotation``; and ``depth``, the depth network on frame 0:
     ``saturated`` (share of pixels whose disparity lies within 1 % of the sigmoid head's largest,
     ``DISP_ALPHA + DISP_BETA``, where it has no gradient left) and ``spread`` (per image, the
@@ -347,11 +376,10 @@ def motion_agreement(
         rows["t_target"].append(t_target)
     pairs.close()
     t, tt = np.array(rows["t"]), np.array(rows["t_target"])
-    cos = (t * tt).sum(1) / np.maximum(np.linalg.norm(t, axis=1) * np.linalg.norm(tt, axis=1), 1e-12)
     result: dict[str, Any] = {
         "num_pairs": len(t),
         "pose_rotation": _axis_figures(np.array(rows["pose_target"]), np.array(rows["pose"])),
-        "translation": {"agree": float(np.mean(cos > 0)), "mean_cos": float(np.mean(cos))},
+        "translation": _translation_figures(tt, t),
         "depth": {"saturated": float(np.mean(rows["saturated"])), "spread": float(np.mean(rows["spread"]))},
         # the source frames' motion: do they turn with their sideways motion or against it
         "pairs": {"yaw_sideways_agreement": yaw_sideways_agreement(np.array(rows["R"]), np.array(rows["t_source"]))},

@@ -250,6 +250,10 @@ def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "translation_agree": float(np.mean([r["motion"]["translation"]["agree"] for r in mine]))
             if all("motion" in r for r in mine)
             else None,
+            # 1: the pose network gives every pair the same direction, whatever its agreement
+            "translation_concentration": _mean_motion(mine, "concentration"),
+            # the pose network's translation against the pairs' sideways motion (the largest flow)
+            "sideways_corr": _mean_motion(mine, "corr", "x"),
         }
     constant = runs[0]["constant_depth"] if runs else {}
     verdict = {}
@@ -269,7 +273,9 @@ def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     verdict["every_arm_beats_constant"] = bool(arms) and all(
         a["abs_rel"]["max"] < constant.get("abs_rel", math.inf) for a in arms.values()
     )
-    return {"arms": arms, "constant_depth": constant, "verdict": verdict}
+    # how alike the training pairs' own translation directions are (beside the arms' concentration)
+    pairs_concentration = _mean_motion(list(runs), "target_concentration")
+    return {"arms": arms, "constant_depth": constant, "verdict": verdict, "pairs_concentration": pairs_concentration}
 
 
 def plot(results: dict[str, Any], path: Path) -> Path:
@@ -305,14 +311,17 @@ def plot(results: dict[str, Any], path: Path) -> Path:
             f"{a['abs_rel']['min']:.4f}-{a['abs_rel']['max']:.4f}",
             f"{a['a1']['mean']:.3f}",
             "" if a.get("translation_agree") is None else f"{a['translation_agree']:.0%}",
+            "" if a.get("translation_concentration") is None else f"{a['translation_concentration']:.2f}",
         ]
         for arm, a in results["summary"]["arms"].items()
     ]
     if constant is not None:
-        rows.append(["constant", f"{constant:.4f}", "", f"{results['summary']['constant_depth']['a1']:.3f}", ""])
-    # t agree: the share of training pairs whose translation the pose network points the right way
-    labels = ["arm", "AbsRel", "seeds' range", "a1", "t agree"]
-    table = tab.table(cellText=rows, colLabels=labels, colWidths=[0.2, 0.17, 0.3, 0.14, 0.17], loc="center")
+        rows.append(["constant", f"{constant:.4f}", "", f"{results['summary']['constant_depth']['a1']:.3f}", "", ""])
+    # t agree: the share of training pairs whose translation the pose network points the right way;
+    # t conc: how alike its directions are (1: the same for every pair)
+    labels = ["arm", "AbsRel", "seeds' range", "a1", "t agree", "t conc"]
+    widths = [0.18, 0.15, 0.27, 0.12, 0.14, 0.14]
+    table = tab.table(cellText=rows, colLabels=labels, colWidths=widths, loc="center")
     table.auto_set_font_size(False)
     table.set_fontsize(9)
     table.scale(1, 1.6)
@@ -321,6 +330,24 @@ def plot(results: dict[str, Any], path: Path) -> Path:
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return path
+
+
+def _mean_motion(runs: list[dict[str, Any]], *keys: str) -> float | None:
+    """Mean over runs of ``motion.translation[keys...]``; None where a run lacks it."""
+    values = []
+    for r in runs:
+        value: Any = r.get("motion", {}).get("translation", {})
+        for key in keys:
+            value = value.get(key) if isinstance(value, dict) else None
+        if value is None:
+            return None
+        values.append(value)
+    return float(np.mean(values)) if values else None
+
+
+def _motion_is_current(motion: dict[str, Any]) -> bool:
+    """Whether a finished run's motion figures include every figure ``motion_agreement`` gives now."""
+    return "yaw_sideways_agreement" in motion.get("pairs", {}) and "concentration" in motion.get("translation", {})
 
 
 def run_comparison(
@@ -359,7 +386,7 @@ def run_comparison(
             if on_run is not None:
                 on_run(todo.index((arm, seed)), len(todo), arm, seed)
             done[(arm, seed)] = run_one(out, arm, seed, data, s, progress)
-        elif "yaw_sideways_agreement" not in done[(arm, seed)].get("motion", {}).get("pairs", {}):
+        elif not _motion_is_current(done[(arm, seed)].get("motion", {})):
             # finished before these figures existed
             model = _run_dir(out, arm, seed) / MODEL
             if model.is_file():
