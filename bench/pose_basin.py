@@ -1,6 +1,6 @@
 """Does the photometric loss lead the pose network to each pair's motion? One fixed batch, fitted.
 
-    python bench/pose_basin.py DATASET [--pairs 8] [--steps 200] [--scales 1,4] [--precision fp32]
+    python bench/pose_basin.py DATASET [--pairs 8] [--steps 200] [--scales 1,4] [--precision fp32] [--blur 0]
 
 DATASET is a weakrect dataset, e.g. ``OUT/data/rectified`` of ``weakrect experiment OUT``. The
 batch is ``--pairs`` pairs spread evenly over it, as stored (no augmentation). For each loss scale
@@ -33,7 +33,21 @@ from weakrect.train.trainer import SCDepth, training_losses
 OUT = Path(__file__).resolve().parents[1] / "bench_out" / "pose_basin.json"
 
 
-def fit(dataset: str, items: list[int], scales: int, steps: int, precision: str) -> dict:
+def blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Gaussian blur of (B, C, H, W) images by ``sigma`` px (reflected borders); ``sigma`` 0: as given."""
+    if sigma <= 0:
+        return images
+    radius = max(1, int(np.ceil(3 * sigma)))
+    x = torch.arange(-radius, radius + 1, dtype=images.dtype)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    k = k / k.sum()
+    c = images.shape[1]
+    out = torch.nn.functional.pad(images, (radius, radius, radius, radius), mode="reflect")
+    out = torch.nn.functional.conv2d(out, k.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)
+    return torch.nn.functional.conv2d(out, k.view(1, 1, -1, 1).repeat(c, 1, 1, 1), groups=c)
+
+
+def fit(dataset: str, items: list[int], scales: int, steps: int, precision: str, sigma: float = 0.0) -> dict:
     cfg = resolve_train_config(
         PAIR_RECIPE,
         {"datasets": [dataset], "out": "unused", "optim": {"steps": steps}},
@@ -43,6 +57,7 @@ def fit(dataset: str, items: list[int], scales: int, steps: int, precision: str)
     stored = [pairs.read(i) for i in items]
     batch = [pairs.sample(p) for p in stored]
     img0, img1, K = (torch.stack([b[k] for b in batch]) for k in ("img0", "img1", "K"))
+    img0, img1 = blur(img0, sigma), blur(img1, sigma)
     torch.manual_seed(0)
     model = SCDepth(False)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr)
@@ -66,6 +81,7 @@ def fit(dataset: str, items: list[int], scales: int, steps: int, precision: str)
     pairs.close()
     return {
         "scales": scales,
+        "blur_px": sigma,
         "precision": precision,
         "final_loss": float(loss.detach()),
         "seconds": time.perf_counter() - t0,
@@ -80,16 +96,23 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--scales", default="1,4", help="loss scale counts to compare, comma-separated")
     ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"))
+    ap.add_argument(
+        "--blur",
+        type=float,
+        default=0.0,
+        help="Gaussian blur of the batch's images, px at the stored size (a smoother image, a wider basin?)",
+    )
     args = ap.parse_args()
     n = len(PairDataset([args.dataset]))
     items = sorted({int(round(v)) for v in np.linspace(0, n - 1, min(args.pairs, n))})
     results = []
     for scales in (int(v) for v in args.scales.split(",")):
-        r = fit(args.dataset, items, scales, args.steps, args.precision)
+        r = fit(args.dataset, items, scales, args.steps, args.precision, args.blur)
         results.append(r)
         wrong = sum(row["cos"] < 0 for row in r["pairs"])
         print(
-            f"{scales} scale(s), {r['precision']}: reversed translation on {wrong} of {len(items)} pairs "
+            f"{scales} scale(s), {r['precision']}, blur {args.blur:g} px: reversed translation on {wrong} of "
+            f"{len(items)} pairs "
             f"(final loss {r['final_loss']:.4f}, {r['seconds']:.0f} s)"
         )
         for row in r["pairs"]:
@@ -98,7 +121,7 @@ def main() -> int:
                 f"  parallax {row['parallax_px']:5.1f} px  cos {row['cos']:+.2f}"
             )
     OUT.parent.mkdir(parents=True, exist_ok=True)
-    atomic.write_json(OUT, {"dataset": args.dataset, "steps": args.steps, "results": results})
+    atomic.write_json(OUT, {"dataset": args.dataset, "steps": args.steps, "blur_px": args.blur, "results": results})
     print(f"wrote {OUT}", file=sys.stderr)
     return 0
 
