@@ -23,13 +23,8 @@ from pathlib import Path
 import cv2
 import h5py
 
+from weakrect.dataset import shards
 from weakrect.train.experiment import ExperimentSettings, run_comparison
-
-
-def _dataset_names(f: h5py.File) -> list[str]:
-    names: list[str] = []
-    f.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
-    return names
 
 
 def blur_dataset(path: Path, sigma: float) -> int:
@@ -37,9 +32,10 @@ def blur_dataset(path: Path, sigma: float) -> int:
     count = 0
     for shard in sorted(path.rglob("*.h5")):
         with h5py.File(shard, "r+") as f:
-            for name in [n for n in _dataset_names(f) if n.rsplit("/", 1)[-1] in ("image0", "image1")]:
-                f[name][...] = cv2.GaussianBlur(f[name][()], (0, 0), sigma)
-                count += 1
+            for group in shards.pair_groups(f):
+                for name in ("image0", "image1"):
+                    f[group][name][...] = cv2.GaussianBlur(f[group][name][()], (0, 0), sigma)
+                    count += 1
     return count
 
 

@@ -246,6 +246,15 @@ def _print_motion(motion: dict[str, Any]) -> None:
         ui.echo(f"the pairs turn with their sideways motion (+1) or against it (-1): {coupling:+.2f} on average")
 
 
+# the experiment table's columns that a run may lack (older results), with their formats
+_OPTIONAL_ARM_CELLS = (
+    ("disparity_corr", "+.2f"),
+    ("translation_agree", ".0%"),
+    ("translation_concentration", ".2f"),
+    ("sideways_corr", "+.2f"),
+)
+
+
 def _ints(value: str) -> tuple[int, ...]:
     try:
         return tuple(int(v) for v in value.split(","))
@@ -365,23 +374,9 @@ def experiment_command(
     t = ui.table(["arm", "abs_rel", "range", "a1", "depth corr", "t agree", "t conc", "t corr x", "steps/s"])
     for arm, a in summary["arms"].items():
         rng = f"{a['abs_rel']['min']:.4f}-{a['abs_rel']['max']:.4f}"
-        agree = "" if a.get("translation_agree") is None else f"{a['translation_agree']:.0%}"
-        corr = "" if a.get("disparity_corr") is None else f"{a['disparity_corr']:+.2f}"
-        conc = "" if a.get("translation_concentration") is None else f"{a['translation_concentration']:.2f}"
-        side = "" if a.get("sideways_corr") is None else f"{a['sideways_corr']:+.2f}"
+        cells = ["" if a.get(key) is None else format(a[key], spec) for key, spec in _OPTIONAL_ARM_CELLS]
         ui.add_row(
-            t,
-            [
-                arm,
-                f"{a['abs_rel']['mean']:.4f}",
-                rng,
-                f"{a['a1']['mean']:.3f}",
-                corr,
-                agree,
-                conc,
-                side,
-                f"{a['steps_per_s']:.2f}",
-            ],
+            t, [arm, f"{a['abs_rel']['mean']:.4f}", rng, f"{a['a1']['mean']:.3f}", *cells, f"{a['steps_per_s']:.2f}"]
         )
     const = summary["constant_depth"]
     ui.add_row(t, ["constant", f"{const['abs_rel']:.4f}", "", f"{const['a1']:.3f}", "", "", "", "", ""], style="dim")

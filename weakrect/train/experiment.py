@@ -247,9 +247,7 @@ def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
             if all(r.get("disparity_corr") is not None for r in mine)
             else None,
             # share of training pairs whose translation the pose network points the right way
-            "translation_agree": float(np.mean([r["motion"]["translation"]["agree"] for r in mine]))
-            if all("motion" in r for r in mine)
-            else None,
+            "translation_agree": _mean_motion(mine, "agree"),
             # 1: the pose network gives every pair the same direction, whatever its agreement
             "translation_concentration": _mean_motion(mine, "concentration"),
             # the pose network's translation against the pairs' sideways motion (the largest flow)
