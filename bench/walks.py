@@ -17,7 +17,8 @@ each into ``OUT/<variant>``:
 For each run it prints the held-out AbsRel against a constant depth's, the held-out disparity's
 correlation with the truth (right structure, flat or inverted), the depth's spread, the yaw the pose
 network reproduces, its translation's concentration (1: the same direction for every pair; the
-pairs' own beside it) and correlation with the pairs' sideways (x) and vertical (y) motion, and
+pairs' own beside it), correlation with the pairs' sideways (x) and vertical (y) motion and
+reversal (+1 when swapping a pair's frames reverses the predicted translation), and
 ``yaw_sideways_agreement`` of the trained-on dataset's estimated poses.
 Writes ``OUT/walks.json``.
 """
@@ -81,11 +82,13 @@ def main(argv: list[str] | None = None) -> int:
                     "pairs_concentration": motion["translation"]["target_concentration"],
                     "sideways_corr": motion["translation"]["corr"]["x"],
                     "vertical_corr": motion["translation"]["corr"]["y"],
+                    # +1: the frames swapped, the predicted translation reverses; -1: it does not
+                    "translation_reversal": motion["translation"]["reversal"],
                 }
             )
     print()
     head = ["variant", "arm", "seed", "pairs", "turn/side", "AbsRel", "constant", "disp corr", "spread", "yaw gain"]
-    head += ["t conc (pairs)", "t corr x", "t corr y"]
+    head += ["t conc (pairs)", "t corr x", "t corr y", "t rev"]
     print(" | ".join(head))
 
     def fmt(v: float | None, spec: str) -> str:
@@ -108,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"{row['translation_concentration']:.2f} ({row['pairs_concentration']:.2f})",
                     fmt(row["sideways_corr"], "+.2f"),
                     fmt(row["vertical_corr"], "+.2f"),
+                    fmt(row["translation_reversal"], "+.2f"),
                 ]
             )
         )

@@ -104,12 +104,13 @@ def test_a_rerun_keeps_the_finished_runs(experiment):
     again = run_comparison(out, TINY)
     assert again["runs"] == results["runs"]
     assert {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/model.pt")} == stamps
-    # and so do runs whose motion figures lack the translation's concentration (added later)
-    stored = json.loads((out / "results.json").read_text())
-    for run in stored["runs"]:
-        del run["motion"]["translation"]["concentration"]
-    (out / "results.json").write_text(json.dumps(stored))
-    assert run_comparison(out, TINY)["runs"] == results["runs"]
+    # and so do runs whose motion figures lack the translation's concentration or reversal (added later)
+    for figure in ("concentration", "reversal"):
+        stored = json.loads((out / "results.json").read_text())
+        for run in stored["runs"]:
+            del run["motion"]["translation"][figure]
+        (out / "results.json").write_text(json.dumps(stored))
+        assert run_comparison(out, TINY)["runs"] == results["runs"]
     # another choice of arms with the same training settings reuses their runs too
     fewer = run_comparison(out, replace(TINY, arms=("rectified",)))
     assert fewer["runs"] == [r for r in results["runs"] if r["arm"] == "rectified"]
@@ -175,7 +176,11 @@ def test_motion_agreement_scores_the_pose_network_against_the_pairs(experiment, 
         p = pairs.read(i)
         images, _ = resize([np.asarray(p[k], np.float32) / 255.0 for k in ("image0", "image1")], p["K"], *size)
         key = b"".join(normalize(torch.from_numpy(im.transpose(2, 0, 1))).numpy().tobytes() for im in images)
-        oracle[key] = np.concatenate([sign * 0.3 * np.asarray(p["t"]), _euler_of(np.asarray(p["R"]))])
+        R, t = np.asarray(p["R"]), sign * 0.3 * np.asarray(p["t"])
+        oracle[key] = np.concatenate([t, _euler_of(R)])
+        # the frames swapped: the inverse motion
+        swapped = b"".join(normalize(torch.from_numpy(im.transpose(2, 0, 1))).numpy().tobytes() for im in images[::-1])
+        oracle[swapped] = np.concatenate([-R.T @ t, _euler_of(R.T)])
     pairs.close()
 
     def forward(self, img0, img1):
@@ -189,7 +194,7 @@ def test_motion_agreement_scores_the_pose_network_against_the_pairs(experiment, 
     monkeypatch.setattr(DispResNet, "forward", saturated)
     scored = motion_agreement(out / "runs" / "raw-seed0", dataset)
     assert scored["depth"]["saturated"] == 1.0 and scored["depth"]["spread"] < 1e-5
-    assert scored["num_pairs"] == len(oracle)
+    assert scored["num_pairs"] == len(oracle) // 2
     yaw = scored["pose_rotation"]["y"]
     assert yaw["target_deg"] > 1.0 and yaw["gain"] == pytest.approx(1.0, abs=1e-4) and yaw["corr"] > 0.999
     assert yaw["predicted_deg"] == pytest.approx(yaw["target_deg"], rel=1e-4)
@@ -199,6 +204,7 @@ def test_motion_agreement_scores_the_pose_network_against_the_pairs(experiment, 
     assert moved["concentration"] == pytest.approx(moved["target_concentration"], abs=1e-5)
     assert all(c == pytest.approx(sign, abs=1e-4) for c in moved["corr"].values() if c is not None)
     assert moved["corr"]["x"] is not None  # the walk moves sideways, by various amounts
+    assert moved["reversal"] == pytest.approx(1.0, abs=1e-5)  # swapped frames give the inverse motion
     assert motion_agreement(out / "runs" / "raw-seed0", dataset, max_pairs=5)["num_pairs"] == 5
 
 

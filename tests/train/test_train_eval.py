@@ -7,6 +7,7 @@ import pytest
 from weakrect.errors import InputError
 from weakrect.train.evaluate import (
     PROTOCOLS,
+    _reversal,
     _translation_figures,
     crop_mask,
     depth_metrics,
@@ -67,6 +68,17 @@ def test_translation_figures_tell_a_constant_direction_from_one_that_follows_the
     assert mirrored["corr"]["x"] == pytest.approx(-1.0)
     assert mirrored["corr"]["y"] == pytest.approx(1.0) and mirrored["corr"]["z"] == pytest.approx(1.0)
     assert mirrored["agree"] < 0.2
+
+
+def test_reversal_tells_a_network_that_reads_the_order_of_the_frames_from_one_that_does_not():
+    rng = np.random.default_rng(1)
+    forward = rng.normal(size=(100, 3))
+    # swapping the frames reverses the motion: the inverse of the swapped prediction is the forward one
+    assert _reversal(forward, 0.5 * forward) == pytest.approx(1.0)
+    # the same translation whichever frame comes first: its inverse points the other way
+    assert _reversal(forward, -forward) == pytest.approx(-1.0)
+    # unrelated predictions in the two orders
+    assert abs(_reversal(forward, rng.normal(size=(100, 3)))) < 0.2
 
 
 def test_metrics_by_hand():

@@ -229,6 +229,7 @@ def test_train_and_eval_commands(synth, trained, tmp_path):
         "z",
     }
     assert "predicted directions' concentration" in result.output
+    assert -1 - 1e-9 <= motion["translation"]["reversal"] <= 1 + 1e-9 and "the frames swapped" in result.output
     bad = runner.invoke(main, ["eval", str(trained[0]), str(synth["frames"]), "--pairs", str(tmp_path)])
     assert bad.exit_code == 2 and "is not a weakrect dataset" in bad.output, bad.output
     help_text = runner.invoke(train_command, ["--help"], terminal_width=240).output

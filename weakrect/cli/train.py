@@ -234,6 +234,11 @@ def _print_motion(motion: dict[str, Any]) -> None:
             f"  predicted directions' concentration {moved['concentration']:.2f} (1: the same direction for every "
             f"pair; the pairs' own {moved['target_concentration']:.2f}); correlation with the pairs' per axis: {corr}"
         )
+    if "reversal" in moved:
+        ui.echo(
+            f"  the frames swapped, the inverse of the predicted translation against it: mean cosine "
+            f"{moved['reversal']:+.2f} (+1: swapping reverses the motion; -1: the same translation in either order)"
+        )
     t = ui.table(["network", "axis", "pair turns (deg)", "predicted (deg)", "gain", "corr"])
     for name, key in (("pose", "pose_rotation"), ("ARN", "arn_rotation")):
         for axis, f in motion.get(key, {}).items():
@@ -252,6 +257,7 @@ _OPTIONAL_ARM_CELLS = (
     ("translation_agree", ".0%"),
     ("translation_concentration", ".2f"),
     ("sideways_corr", "+.2f"),
+    ("translation_reversal", "+.2f"),
 )
 
 
@@ -371,7 +377,7 @@ def experiment_command(
     finally:
         bar.close()
     summary = results["summary"]
-    t = ui.table(["arm", "abs_rel", "range", "a1", "depth corr", "t agree", "t conc", "t corr x", "steps/s"])
+    t = ui.table(["arm", "abs_rel", "range", "a1", "depth corr", "t agree", "t conc", "t corr x", "t rev", "steps/s"])
     for arm, a in summary["arms"].items():
         rng = f"{a['abs_rel']['min']:.4f}-{a['abs_rel']['max']:.4f}"
         cells = ["" if a.get(key) is None else format(a[key], spec) for key, spec in _OPTIONAL_ARM_CELLS]
@@ -379,7 +385,8 @@ def experiment_command(
             t, [arm, f"{a['abs_rel']['mean']:.4f}", rng, f"{a['a1']['mean']:.3f}", *cells, f"{a['steps_per_s']:.2f}"]
         )
     const = summary["constant_depth"]
-    ui.add_row(t, ["constant", f"{const['abs_rel']:.4f}", "", f"{const['a1']:.3f}", "", "", "", "", ""], style="dim")
+    blanks = [""] * (len(_OPTIONAL_ARM_CELLS) + 1)  # the optional cells and steps/s
+    ui.add_row(t, ["constant", f"{const['abs_rel']:.4f}", "", f"{const['a1']:.3f}", *blanks], style="dim")
     ui.print_table(t)
     for key, value in summary["verdict"].items():
         ui.echo(f"{key}: {value}")
@@ -389,5 +396,9 @@ def experiment_command(
         ui.echo(
             "t conc: concentration of those directions (1: the same for every pair; the pairs' own "
             f"{summary['pairs_concentration']:.2f}); t corr x: their correlation with the pairs' sideways motion"
+        )
+        ui.echo(
+            "t rev: does swapping a pair's frames reverse its predicted translation (+1 yes; -1 the same translation "
+            "in either order)"
         )
     ui.echo(f"wrote {out}/results.json and {out}/results.png")

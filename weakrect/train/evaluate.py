@@ -297,6 +297,15 @@ def _translation_figures(target: np.ndarray, predicted: np.ndarray) -> dict[str,
     }
 
 
+def _reversal(forward: np.ndarray, back_inverted: np.ndarray) -> float:
+    """Mean cosine between the translations predicted for the frames in order (N, 3) and the inverses
+    of those predicted for them swapped: 1 when swapping the frames reverses the predicted motion, as
+    it must; -1 when the network gives the same translation whichever frame comes first (it cannot
+    tell the direction of the motion from the pair, and is right in one of the two orders)."""
+    unit = [v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12) for v in (forward, back_inverted)]
+    return float((unit[0] * unit[1]).sum(1).mean())
+
+
 @torch.no_grad()
 def motion_agreement(
     run_or_checkpoint: str | os.PathLike,
@@ -322,7 +331,8 @@ def motion_agreement(
     ``predicted_deg``, ``gain``, ``corr``, see ``_axis_figures``); ``translation``: ``agree`` (share
     of pairs whose predicted direction is within 90 deg of the target's), ``mean_cos``,
     ``concentration`` and ``target_concentration`` (does it give every pair the same direction?)
-    and per-axis ``corr`` (see ``_translation_figures``); with the
+    and per-axis ``corr`` (see ``_translation_figures``), and ``reversal`` (does swapping the frames
+    reverse the predicted translation? see ``_reversal``); with the
     ARN, ``arn_rotation`` as ``pose_rotation``; and ``depth``, the depth network on frame 0:
     ``saturated`` (share of pixels whose disparity lies within 1 % of the sigmoid head's largest,
     ``DISP_ALPHA + DISP_BETA``, where it has no gradient left) and ``spread`` (per image, the
@@ -343,7 +353,7 @@ def motion_agreement(
     model.to(dev).eval()
     size = tuple(int(v) for v in ckpt["size"])
     pairs = PairDataset(datasets if isinstance(datasets, list) else [datasets], size=size)
-    keys = ("target", "pose", "arn", "pose_target", "t", "t_target", "saturated", "spread", "R", "t_source")
+    keys = ("target", "pose", "arn", "pose_target", "t", "t_back", "t_target", "saturated", "spread", "R", "t_source")
     rows: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     top = 0.99 * DISP_ALPHA + DISP_BETA
     n = len(pairs)
@@ -370,6 +380,9 @@ def motion_agreement(
             rows["arn"].append(so3_log(R_a))
             R_target, t_target = R_a.T @ R_target, R_a.T @ t_target
         pose = pose_vec2mat(model.pose_net(img0, img1).float())[0].cpu().numpy().astype(np.float64)
+        # the frames swapped: its inverse should be the same motion
+        back = pose_vec2mat(model.pose_net(img1, img0).float())[0].cpu().numpy().astype(np.float64)
+        rows["t_back"].append(-back[:, :3].T @ back[:, 3])
         rows["pose"].append(so3_log(pose[:, :3]))
         rows["pose_target"].append(so3_log(R_target))
         rows["t"].append(pose[:, 3])
@@ -379,7 +392,7 @@ def motion_agreement(
     result: dict[str, Any] = {
         "num_pairs": len(t),
         "pose_rotation": _axis_figures(np.array(rows["pose_target"]), np.array(rows["pose"])),
-        "translation": _translation_figures(tt, t),
+        "translation": {**_translation_figures(tt, t), "reversal": _reversal(t, np.array(rows["t_back"]))},
         "depth": {"saturated": float(np.mean(rows["saturated"])), "spread": float(np.mean(rows["spread"]))},
         # the source frames' motion: do they turn with their sideways motion or against it
         "pairs": {"yaw_sideways_agreement": yaw_sideways_agreement(np.array(rows["R"]), np.array(rows["t_source"]))},

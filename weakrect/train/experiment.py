@@ -252,6 +252,8 @@ def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "translation_concentration": _mean_motion(mine, "concentration"),
             # the pose network's translation against the pairs' sideways motion (the largest flow)
             "sideways_corr": _mean_motion(mine, "corr", "x"),
+            # +1: swapping a pair's frames reverses the predicted translation; -1: the same in either order
+            "translation_reversal": _mean_motion(mine, "reversal"),
         }
     constant = runs[0]["constant_depth"] if runs else {}
     verdict = {}
@@ -345,7 +347,8 @@ def _mean_motion(runs: list[dict[str, Any]], *keys: str) -> float | None:
 
 def _motion_is_current(motion: dict[str, Any]) -> bool:
     """Whether a finished run's motion figures include every figure ``motion_agreement`` gives now."""
-    return "yaw_sideways_agreement" in motion.get("pairs", {}) and "concentration" in motion.get("translation", {})
+    translation = motion.get("translation", {})
+    return "yaw_sideways_agreement" in motion.get("pairs", {}) and {"concentration", "reversal"} <= set(translation)
 
 
 def run_comparison(
