@@ -208,6 +208,25 @@ def test_motion_agreement_scores_the_pose_network_against_the_pairs(experiment, 
     assert motion_agreement(out / "runs" / "raw-seed0", dataset, max_pairs=5)["num_pairs"] == 5
 
 
+@pytest.mark.parametrize("reversal", [-0.9, 0.8])
+def test_the_command_says_which_pose_networks_cannot_tell_the_order_of_the_frames(
+    experiment, tmp_path, monkeypatch, reversal
+):
+    """The table shows each arm's reversal; a negative one (the same translation in either order)
+    gets a note naming the arm."""
+    _, results = experiment
+    results = json.loads(json.dumps(results))
+    for arm in results["summary"]["arms"].values():
+        arm["translation_reversal"] = 0.9
+    results["summary"]["arms"]["rectified"]["translation_reversal"] = reversal
+    monkeypatch.setattr("weakrect.train.experiment.run_comparison", lambda *args, **kwargs: results)
+    result = CliRunner().invoke(main, ["experiment", str(tmp_path / "out")], terminal_width=200)
+    assert result.exit_code == 0, result.output
+    assert "t rev" in result.output and f"{reversal:+.2f}" in result.output
+    noted = [line.split(" give ")[0] for line in result.output.splitlines() if line.startswith("note: the pose")]
+    assert noted == ([] if reversal > 0 else ["note: the pose networks of rectified"])
+
+
 def test_the_command_passes_set_to_every_arm_and_refuses_unknown_settings(tmp_path, monkeypatch):
     seen = {}
 

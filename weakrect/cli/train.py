@@ -401,4 +401,12 @@ def experiment_command(
             "t rev: does swapping a pair's frames reverse its predicted translation (+1 yes; -1 the same translation "
             "in either order)"
         )
+    unordered = [arm for arm, a in summary["arms"].items() if (a.get("translation_reversal") or 0) < 0]
+    if unordered:
+        ui.echo(
+            f"note: the pose networks of {', '.join(unordered)} give about the same translation whichever frame "
+            "comes first (t rev < 0): they cannot tell which way the camera moved, and are right in one of the two "
+            "orders of each pair (README, 'Why the rectified pose networks give one direction to every pair')",
+            style="yellow",
+        )
     ui.echo(f"wrote {out}/results.json and {out}/results.png")
