@@ -4,6 +4,7 @@ checkpoint and at the end, and an interrupted experiment continues instead of st
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -261,3 +262,27 @@ def test_the_7scenes_example_splits_the_excerpt_by_links(seven_scenes, tmp_path)
     assert held[0] == "frame-000120.color.jpg" and held[-1] == "frame-000149.color.jpg" and len(held) == 30
     linked = list((train / "seq-01").iterdir()) + list(heldout.iterdir())
     assert all(p.is_symlink() and p.resolve().parent == seven_scenes.resolve() for p in linked)  # nothing copied
+
+
+def test_order_mask_sorts_each_order_by_its_predicted_sideways_direction(experiment, monkeypatch):
+    """bench/order_mask.py: a pose network that gives the same translation in either order is right
+    in exactly one order of every pair; the auto-mask's share is a fraction of the valid pixels."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    import order_mask
+
+    out, _ = experiment
+
+    def same_either_way(self, img0, img1):  # 1 cm to the right (forward returns the scaled pose)
+        return torch.tensor([[0.01, 0.0, 0.0, 0.0, 0.0, 0.0]]).repeat(img0.shape[0], 1)
+
+    monkeypatch.setattr(PoseResNet, "forward", same_either_way)
+    rows = order_mask.order_shares(out / "runs" / "rectified-seed0", out / "data" / "rectified")
+    pairs = PairDataset([out / "data" / "rectified"])
+    num_pairs = len(pairs)
+    pairs.close()
+    assert len(rows) == 2 * num_pairs
+    right = [r for r, _ in rows]
+    assert right[0::2] == [not r for r in right[1::2]]  # one order of each pair right, the other wrong
+    assert all(0.0 <= share <= 1.0 for _, share in rows) and len({share for _, share in rows}) > 1, rows[:6]
+    with pytest.raises(SystemExit, match="ARN"):
+        order_mask.order_shares(out / "runs" / "raw-arn-seed0", out / "data" / "raw")
