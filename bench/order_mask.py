@@ -26,9 +26,8 @@ import torch
 from weakrect.io import atomic
 from weakrect.train import losses
 from weakrect.train.data import PairDataset
-from weakrect.train.evaluate import checkpoint_config, checkpoint_weights, load_checkpoint, resolve_checkpoint
+from weakrect.train.evaluate import checkpoint_config, load_model
 from weakrect.train.geometry import inverse_warp, pose_vec2mat
-from weakrect.train.trainer import SCDepth
 
 OUT = Path(__file__).resolve().parents[1] / "bench_out" / "order_mask.json"
 
@@ -37,13 +36,10 @@ OUT = Path(__file__).resolve().parents[1] / "bench_out" / "order_mask.json"
 def order_shares(run: Path, dataset: Path) -> list[tuple[bool, float]]:
     """(predicted sideways sign right, share of valid pixels the auto-mask keeps) for each order of
     each pair."""
-    ckpt = load_checkpoint(resolve_checkpoint(run))
-    cfg = checkpoint_config(ckpt)
-    if cfg.model.arn:
+    model, ckpt = load_model(run)
+    if model.rotation_net is not None:
         raise SystemExit(f"{run} trained with the ARN: its pose network sees warped frames; pick another run")
-    model = SCDepth.from_config(cfg.model)
-    model.load_state_dict(checkpoint_weights(ckpt))
-    model.eval()
+    cfg = checkpoint_config(ckpt)
     pairs = PairDataset([dataset], size=tuple(int(v) for v in ckpt["size"]))
     rows = []
     for i in range(len(pairs)):

@@ -39,7 +39,16 @@ from .data import normalize
 from .networks import DISP_ALPHA, DISP_BETA, DispResNet
 from .precision import autocast, resolve_precision
 from .protocols import PROTOCOLS, Protocol  # noqa: F401  (Protocol is part of this API)
-from .trainer import CHECKPOINT_DIR, LAST, MODEL, checkpoint_config, checkpoint_weights, load_checkpoint, resolve_device
+from .trainer import (
+    CHECKPOINT_DIR,
+    LAST,
+    MODEL,
+    SCDepth,
+    checkpoint_config,
+    checkpoint_weights,
+    load_checkpoint,
+    resolve_device,
+)
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "log10", "a1", "a2", "a3")
 
@@ -270,6 +279,11 @@ def _axis_figures(target: np.ndarray, predicted: np.ndarray) -> dict[str, dict[s
     return out
 
 
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    """(N, 3) vectors scaled to unit length (zero vectors stay zero)."""
+    return vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), 1e-12)
+
+
 def _translation_figures(target: np.ndarray, predicted: np.ndarray) -> dict[str, Any]:
     """Predicted against target translations (N, 3), compared as directions (their scales differ).
 
@@ -281,7 +295,7 @@ def _translation_figures(target: np.ndarray, predicted: np.ndarray) -> dict[str,
     the correlation of the predicted and target unit directions' components over the pairs (None
     where either does not vary).
     """
-    unit = [v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12) for v in (target, predicted)]
+    unit = [_unit(target), _unit(predicted)]
     cos = (unit[0] * unit[1]).sum(1)
     corr = {}
     for i, axis in enumerate(AXES):
@@ -302,8 +316,16 @@ def _reversal(forward: np.ndarray, back_inverted: np.ndarray) -> float:
     of those predicted for them swapped: 1 when swapping the frames reverses the predicted motion, as
     it must; -1 when the network gives the same translation whichever frame comes first (it cannot
     tell the direction of the motion from the pair, and is right in one of the two orders)."""
-    unit = [v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12) for v in (forward, back_inverted)]
-    return float((unit[0] * unit[1]).sum(1).mean())
+    return float((_unit(forward) * _unit(back_inverted)).sum(1).mean())
+
+
+def load_model(run_or_checkpoint: str | os.PathLike) -> tuple[SCDepth, dict[str, Any]]:
+    """The whole network of a run or checkpoint (depth, pose and, with the ARN, rotation network)
+    with its weights, on the CPU in eval mode, and the checkpoint it came from."""
+    ckpt = load_checkpoint(resolve_checkpoint(run_or_checkpoint))
+    model = SCDepth.from_config(checkpoint_config(ckpt).model)
+    model.load_state_dict(checkpoint_weights(ckpt))
+    return model.eval(), ckpt
 
 
 @torch.no_grad()
@@ -344,13 +366,10 @@ def motion_agreement(
     from ..geometry import so3_log, yaw_sideways_agreement
     from .data import PairDataset
     from .geometry import euler2mat, pose_vec2mat, rotation_warp
-    from .trainer import SCDepth
 
-    ckpt = load_checkpoint(resolve_checkpoint(run_or_checkpoint))
-    model = SCDepth.from_config(checkpoint_config(ckpt).model)
-    model.load_state_dict(checkpoint_weights(ckpt))
+    model, ckpt = load_model(run_or_checkpoint)
     dev = resolve_device(device)
-    model.to(dev).eval()
+    model.to(dev)
     size = tuple(int(v) for v in ckpt["size"])
     pairs = PairDataset(datasets if isinstance(datasets, list) else [datasets], size=size)
     keys = ("target", "pose", "arn", "pose_target", "t", "t_back", "t_target", "saturated", "spread", "R", "t_source")
