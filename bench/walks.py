@@ -18,6 +18,9 @@ each into ``OUT/<variant>``:
   flow comes from rotation;
 * ``move0.02``: the default walk with 2 cm of translation a frame instead of 1 (``--trans-m-per-frame``),
   the same rotation: twice the depth parallax.
+* ``cluttered``: the default walk in ``--scene cluttered``: furniture 0.4-0.7 m from every side of
+  where the camera goes (1 m or more in the room): about five times the depth parallax, the same
+  rotation.
 
 For each run it prints the held-out AbsRel against a constant depth's, the held-out disparity's
 correlation with the truth (right structure, flat or inverted), the depth's spread, the yaw the pose
@@ -49,6 +52,9 @@ VARIANTS = {
     "turn0.10": {"rot_deg_per_frame": 0.10},
     # the default walk moving twice as far a frame: twice the depth parallax for the same rotation
     "move0.02": {"trans_m_per_frame": 0.02},
+    # the default walk in a cluttered room: a piece of furniture beside every side of where the camera
+    # goes, 0.4 m or more from it, so the depth varies more than in the real excerpt
+    "cluttered": {"scene": "cluttered"},
 }
 
 

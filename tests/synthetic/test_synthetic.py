@@ -541,3 +541,35 @@ def test_mirror_sideways_reverses_only_the_sideways_steps():
     # the experiment's walk circles a point in front of the camera; its mirror pans with its motion
     before, after = syn.yaw_sideways_agreement(walk), syn.yaw_sideways_agreement(mirrored)
     assert before < -0.5 and after > 0.5 and abs(before + after) < 0.05
+
+
+def _region_gap(boxes: np.ndarray) -> np.ndarray:
+    """(M, 2) horizontal gap of each box beyond the camera region's sides: [:, 0] along x, [:, 1]
+    along y (negative where the box spans the region's extent on that axis)."""
+    lo, hi = boxes[:, 0, :2], boxes[:, 1, :2]
+    return np.maximum(syn.CAMERA_REGION_MIN[:2] - hi, lo - syn.CAMERA_REGION_MAX[:2])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_cluttered_scene_puts_near_structure_beside_every_side(seed):
+    """``cluttered=True`` keeps the wall boxes' draw, keeps every box 0.4 m from where the camera
+    goes, and stands one beside each of the camera region's four sides (or off its corner on that
+    side), at most 0.7 m away (the plain room's nearest is 1 m or more)."""
+    scene = syn.make_scene(seed, cluttered=True)
+    plain = syn.make_scene(seed)
+    lo, hi = scene.boxes[:, 0], scene.boxes[:, 1]
+    assert np.all(lo >= scene.room_min - 1e-9) and np.all(hi <= scene.room_max + 1e-9)
+    assert np.all(lo[:, 2] == 0.0)
+    gap = _region_gap(scene.boxes)
+    dist = np.linalg.norm(np.maximum(gap, 0.0), axis=1)
+    assert np.all(dist >= syn.CLUTTERED_CLEARANCE - 1e-9)
+    near = dist <= syn.CLUTTERED_CLEARANCE + 0.3 + 1e-9
+    # the side a near box stands beside: the axis it is farther off along, and which way
+    sides = set()
+    for m in np.flatnonzero(near):
+        ax = int(gap[m, 1] > gap[m, 0])
+        sides.add((ax, int(lo[m, ax] > syn.CAMERA_REGION_MAX[ax])))
+    assert sides == {(0, 0), (0, 1), (1, 0), (1, 1)}, (seed, scene.boxes)
+    assert not np.any(_region_gap(plain.boxes).max(axis=1) < syn.CAMERA_CLEARANCE - 1e-9)
+    # the draw of the boxes against the walls is the plain room's
+    assert np.array_equal(scene.boxes[:4], plain.boxes[:4])

@@ -338,20 +338,30 @@ def test_the_walks_motion_is_an_option_and_a_walk_rendered_otherwise_is_refused(
     would pass for the new walk's), and the options do not apply to a user's own frames."""
     from weakrect import synthetic
     from weakrect.errors import InputError
-    from weakrect.train.experiment import _check_rendered_walk, prepare_data
+    from weakrect.train.experiment import _render_walk, prepare_data
 
     seen = {}
 
     def fake(out, settings, *args, **kwargs):
-        seen["walk"] = (settings.rot_deg_per_frame, settings.trans_m_per_frame)
+        seen["walk"] = (settings.rot_deg_per_frame, settings.trans_m_per_frame, settings.scene)
         raise KeyboardInterrupt
 
     monkeypatch.setattr("weakrect.train.experiment.run_comparison", fake)
     runner = CliRunner()
     runner.invoke(
-        main, ["experiment", str(tmp_path / "o"), "--rot-deg-per-frame", "0.1", "--trans-m-per-frame", "0.02"]
+        main,
+        [
+            "experiment",
+            str(tmp_path / "o"),
+            "--rot-deg-per-frame",
+            "0.1",
+            "--trans-m-per-frame",
+            "0.02",
+            "--scene",
+            "cluttered",
+        ],
     )
-    assert seen["walk"] == (0.1, 0.02)
+    assert seen["walk"] == (0.1, 0.02, "cluttered")
     (tmp_path / "f").mkdir()
     mixed = runner.invoke(
         main,
@@ -367,18 +377,29 @@ def test_the_walks_motion_is_an_option_and_a_walk_rendered_otherwise_is_refused(
         ],
     )  # even the default value, given explicitly, is refused with --frames
     assert mixed.exit_code == 2 and "--rot-deg-per-frame sets the rendered walk" in mixed.output
+    scene = runner.invoke(
+        main,
+        ["experiment", str(tmp_path / "o"), "--frames", str(tmp_path / "f"), "--eval", str(tmp_path / "f")]
+        + ["--scene", "room"],
+    )
+    assert scene.exit_code == 2 and "--scene sets the rendered walk" in scene.output
+    with pytest.raises(ConfigError, match="unknown scene"):
+        run_comparison(tmp_path / "o", ExperimentSettings(scene="kitchen"))
     with pytest.raises(ConfigError, match="translation > 0"):
         run_comparison(tmp_path / "o", ExperimentSettings(trans_m_per_frame=0.0))
 
     s = replace(TINY, frames=6, render_size=(64, 48))
     folder = tmp_path / "out" / "data" / "frames" / "room"
     walk = synthetic.handheld_trajectory(s.frames, 0, s.rot_deg_per_frame, s.trans_m_per_frame)
+    # rendered before scenes were recorded: it is the room's
     synthetic.render_sequence(folder, s.frames, *s.render_size, seed=0, trajectory=walk)
-    _check_rendered_walk(folder, walk, s)  # the same walk passes
+    _render_walk(folder, walk, s)  # the same walk passes
+    assert not (folder / "render.json").exists()
     for other in (
         replace(s, rot_deg_per_frame=0.2),
         replace(s, trans_m_per_frame=0.02),
         replace(s, render_size=(96, 72)),
+        replace(s, scene="cluttered"),
     ):
         with pytest.raises(InputError, match="rendered with other settings"):
             prepare_data(tmp_path / "out", other)

@@ -274,7 +274,8 @@ def _ints(value: str) -> tuple[int, ...]:
     groups={
         **dict.fromkeys(("arms", "seeds"), "Arms"),
         **dict.fromkeys(
-            ("frames_root", "eval_frames", "walk", "rot_deg_per_frame", "trans_m_per_frame", "every", "k"), "Data"
+            ("frames_root", "eval_frames", "walk", "scene", "rot_deg_per_frame", "trans_m_per_frame", "every", "k"),
+            "Data",
         ),
         **dict.fromkeys(
             ("steps", "batch_size", "width", "height", "eval_every", "pretrained", "set_values"), "Training"
@@ -322,6 +323,14 @@ def _ints(value: str) -> tuple[int, ...]:
     show_default=True,
     help="The rendered walk: as drawn (it mostly turns against its sideways motion), with every step's "
     "sideways motion reversed (it mostly pans with it), or both as two sequences.",
+)
+@click.option(
+    "--scene",
+    type=click.Choice(("room", "cluttered")),
+    default="room",
+    show_default=True,
+    help="The rendered room: furniture 1 m or more from where the camera goes (its depth varies little), "
+    "or cluttered, with a piece beside every side of it, 0.4 m or more away.",
 )
 @click.option(
     "--rot-deg-per-frame",
@@ -374,7 +383,7 @@ def experiment_command(
     if (frames_root is None) != (eval_frames is None):
         raise click.UsageError("--frames and --eval go together")
     if frames_root is not None:
-        for key in ("walk", "rot_deg_per_frame", "trans_m_per_frame"):
+        for key in ("walk", "scene", "rot_deg_per_frame", "trans_m_per_frame"):
             if ctx.get_parameter_source(key) is not click.core.ParameterSource.DEFAULT:
                 flag = "--" + key.replace("_", "-")
                 raise click.UsageError(f"{flag} sets the rendered walk; it does not apply to --frames")

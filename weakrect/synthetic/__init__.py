@@ -31,8 +31,9 @@ floor, against the walls or free-standing.  Every trajectory from
 :func:`handheld_trajectory` keeps the camera centre inside the box
 ``CAMERA_REGION_MIN`` .. ``CAMERA_REGION_MAX`` (around 1.4 m height in the
 middle of the room); every furniture box keeps a horizontal distance of at
-least ``CAMERA_CLEARANCE`` (1 m) from that box, whatever the scene seed,
-and the walls are more than 2.5 m away from it.  :func:`driving_trajectory`
+least ``CAMERA_CLEARANCE`` (1 m) from that box, whatever the scene seed
+(``CLUTTERED_CLEARANCE``, 0.4 m, in a ``make_scene(seed, cluttered=True)``
+room), and the walls are more than 2.5 m away from it.  :func:`driving_trajectory`
 keeps it in ``DRIVING_REGION_MIN`` .. ``DRIVING_REGION_MAX`` (a lane along +y);
 scenes built with ``make_scene(seed, clear_path=DRIVING_CORRIDOR)`` keep every
 box at least 0.45 m (horizontally) from that lane (``roadside=True`` lines it
@@ -60,6 +61,7 @@ from .scene import (
     CAMERA_CLEARANCE,
     CAMERA_REGION_MAX,
     CAMERA_REGION_MIN,
+    CLUTTERED_CLEARANCE,
     DRIVING_CORRIDOR,
     DRIVING_REGION_MAX,
     DRIVING_REGION_MIN,
@@ -96,6 +98,7 @@ __all__ = [
     "CAMERA_REGION_MIN",
     "CAMERA_REGION_MAX",
     "CAMERA_CLEARANCE",
+    "CLUTTERED_CLEARANCE",
     "TEXELS_PER_METRE",
     "NUM_MIP_LEVELS",
     "DRIVING_REGION_MIN",

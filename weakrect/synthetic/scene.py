@@ -28,6 +28,8 @@ CAMERA_REGION_MIN = np.array([2.5, 2.8, 1.26])
 CAMERA_REGION_MAX = np.array([3.5, 4.2, 1.54])
 #: Minimum horizontal distance (m) between any furniture box and the camera region.
 CAMERA_CLEARANCE = 1.0
+#: The same in a ``make_scene(seed, cluttered=True)`` room.
+CLUTTERED_CLEARANCE = 0.4
 #: Texture resolution at mip level 0 (texels per metre: 2 per cm).
 TEXELS_PER_METRE = 200.0
 #: Number of mip levels stored per face (level l has 2**-l resolution).
@@ -147,7 +149,9 @@ _BOX_KINDS = {
 }
 
 
-def _place_boxes(rng: np.random.Generator, clear_path: tuple | None = None, roadside: bool = False):
+def _place_boxes(
+    rng: np.random.Generator, clear_path: tuple | None = None, roadside: bool = False, cluttered: bool = False
+):
     """6-8 boxes standing on the floor: first one against each wall (mostly tall
     cabinets / shelves), then 2-4 free-standing pieces, each beside a different
     side of the camera's keep-out zone (CAMERA_CLEARANCE + 0-0.3 m from the
@@ -159,13 +163,18 @@ def _place_boxes(rng: np.random.Generator, clear_path: tuple | None = None, road
     rectangle no box may overlap: a candidate that does is redrawn like one
     touching another box (so fewer boxes may be placed).  Without it the draws
     are those of the original scenes.  ``roadside`` then adds the rows of
-    :func:`_roadside_boxes` along its long sides."""
+    :func:`_roadside_boxes` along its long sides.  ``cluttered`` places a
+    free-standing piece beside every side of the zone, CLUTTERED_CLEARANCE +
+    0-0.3 m from the camera region (the wall boxes are drawn as without it)."""
     n_free = int(rng.integers(2, 5))
+    clearance = CAMERA_CLEARANCE
+    if cluttered:
+        n_free, clearance = 4, CLUTTERED_CLEARANCE
     kinds = list(_BOX_KINDS)
     tall_kinds = ["cabinet", "shelf"]
     free_kinds = ["table", "crate", "desk", "sofa", "crate", "cabinet", "shelf"]
-    keep_lo = CAMERA_REGION_MIN[:2] - CAMERA_CLEARANCE
-    keep_hi = CAMERA_REGION_MAX[:2] + CAMERA_CLEARANCE
+    keep_lo = CAMERA_REGION_MIN[:2] - clearance
+    keep_hi = CAMERA_REGION_MAX[:2] + clearance
     if clear_path is not None:
         clear_lo = np.array(clear_path[:2], np.float64)
         clear_hi = np.array(clear_path[2:], np.float64)
@@ -290,7 +299,9 @@ def _bake_lighting(
 
 
 @functools.lru_cache(maxsize=4)
-def make_scene(seed: int = 0, clear_path: tuple | None = None, roadside: bool = False) -> Scene:
+def make_scene(
+    seed: int = 0, clear_path: tuple | None = None, roadside: bool = False, cluttered: bool = False
+) -> Scene:
     """Build the textured room for ``seed`` (deterministic; cached, read-only).
 
     A closed box room 6 m (x) x 7 m (y) x 3 m (z, height), Z up, floor at
@@ -310,6 +321,14 @@ def make_scene(seed: int = 0, clear_path: tuple | None = None, roadside: bool = 
     ``roadside=True`` (with a clear path) also lines both of its long sides
     with rows of boxes (typically 6-10 more), like a street; the driving scenes are
     ``make_scene(seed, clear_path=DRIVING_CORRIDOR, roadside=True)``.
+
+    ``cluttered=True``: a free-standing piece beside every side of the camera
+    region, :data:`CLUTTERED_CLEARANCE` (0.4 m) to 0.7 m from it, instead of
+    2-4 of them 1-1.3 m away, so that a :func:`handheld_trajectory` walk
+    sees near structure in most directions.  On the default walk of
+    ``weakrect experiment`` (scene seed 0) the inverse depth's spread (std /
+    mean over its key frames) is then 0.43 against the plain room's 0.14
+    (the 7-Scenes excerpt's: 0.29), its median depth 3.0 m against 3.1.
     """
     if clear_path is not None:
         clear_path = tuple(float(x) for x in clear_path)
@@ -317,7 +336,7 @@ def make_scene(seed: int = 0, clear_path: tuple | None = None, roadside: bool = 
             raise ValueError(f"clear_path must be (x_min, y_min, x_max, y_max), got {clear_path}")
     rng = np.random.default_rng([int(seed), 0x5CE7E])
     dens = float(TEXELS_PER_METRE)
-    boxes, kinds = _place_boxes(rng, clear_path, bool(roadside))
+    boxes, kinds = _place_boxes(rng, clear_path, bool(roadside), bool(cluttered))
 
     # --- face geometry ----------------------------------------------------
     face_axis, face_plane, face_normal, face_uv, face_origin, face_size, face_kind = [], [], [], [], [], [], []

@@ -106,7 +106,8 @@ def handheld_trajectory(
     Lissajous-like curve) inside ``CAMERA_REGION_MIN .. CAMERA_REGION_MAX``
     (x 2.5-3.5, y 2.8-4.2, z 1.26-1.54 m), so it stays in the room for
     any length and is always > 2.5 m from the walls and >= 1 m
-    (horizontally) from the furniture of any scene.  Orientation: looking
+    (horizontally) from the furniture of any scene (>= 0.4 m in a cluttered
+    one).  Orientation: looking
     roughly horizontally (pitch about -8 +- 12 deg, roll within about
     +-2 deg) with a yaw that pans back and
     forth and slowly drifts round the room; rotation is mostly yaw, then

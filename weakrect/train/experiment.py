@@ -8,7 +8,8 @@ By default it renders a rotation-heavy handheld walk through the synthetic room 
 depth) and 30 frames of another walk through it (the held-out frames). ``walk`` picks the walk as
 drawn, its sideways mirror, or both (``ExperimentSettings.walk``): a pose network that cannot yet
 turn explains the raw pairs' yaw by sideways motion and a depth to match, which on the default walk
-puts near things far. Each run records whether its pairs turn with their sideways motion
+puts near things far; ``scene`` the room it walks through (``SCENES``: the plain room, or a cluttered
+one with near furniture on every side). Each run records whether its pairs turn with their sideways motion
 (``motion["pairs"]``) and its held-out disparity's correlation with the truth (``disparity_corr``);
 ``bench/walks.py`` compares the walks (the coupling alone does not decide the sign). ``preprocess``
 makes two datasets of the same pairs that differ only in the rectification (``--no-rectify`` for
@@ -60,6 +61,11 @@ ARMS = {  # name: (dataset, recipe)
 
 # walk: its sequences' folders under OUT/data/frames
 WALKS = {"handheld": ("room",), "mirrored": ("room-mirrored",), "both": ("room", "room-mirrored")}
+# scene: the options of synthetic.make_scene it is rendered with; "room": furniture 1 m or more from
+# where the camera goes, so its depth varies little (median 3.1 m, inverse depth std / mean 0.14 on
+# the default walk's key frames; the 7-Scenes excerpt: 1.7 m, 0.29); "cluttered": a free-standing
+# piece beside every side of that region, 0.4 m or more from it (3.0 m, 0.43)
+SCENES: dict[str, dict[str, Any]] = {"room": {}, "cluttered": {"cluttered": True}}
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,7 @@ class ExperimentSettings:
     # walk with every step's sideways motion reversed (+0.59, see synthetic.mirror_sideways; the
     # 7-Scenes excerpt +0.29); "both": the two as two sequences
     walk: str = "handheld"
+    scene: str = "room"
     heldout_frames: int = 30
     threads: int | None = None
     num_workers: int = 1
@@ -100,6 +107,8 @@ class ExperimentSettings:
             raise ConfigError(f"unknown arm(s) {', '.join(unknown)}; known: {', '.join(ARMS)}")
         if self.walk not in WALKS:
             raise ConfigError(f"unknown walk {self.walk!r}; known: {', '.join(WALKS)}")
+        if self.scene not in SCENES:
+            raise ConfigError(f"unknown scene {self.scene!r}; known: {', '.join(SCENES)}")
         if not (self.rot_deg_per_frame >= 0 and self.trans_m_per_frame > 0):
             raise ConfigError("the rendered walk needs a rotation per frame >= 0 deg and a translation > 0 m")
         if self.every < 1 or self.k < 1:
@@ -120,21 +129,35 @@ def _preprocess_config(s: ExperimentSettings, rectify: bool) -> PreprocessConfig
     )
 
 
-def _check_rendered_walk(folder: Path, walk: np.ndarray, s: ExperimentSettings) -> None:
-    """Refuse a walk rendered earlier into OUT with other settings (its poses or its size differ from
-    what ``s`` draws): its datasets and runs would be mistaken for this walk's."""
+def _render_walk(folder: Path, walk: np.ndarray, s: ExperimentSettings, every: int = 1) -> None:
+    """Render ``walk`` (every ``every``-th frame) into ``folder`` in the settings' scene, or check the
+    walk rendered there earlier: one rendered with other settings (its poses, its size or its scene
+    differ) is refused, as its datasets and runs would be mistaken for this walk's."""
     from ..io.frames import image_size_from_header
 
+    record = folder / "render.json"
+    last = folder / f"frame-{(len(walk) - 1) // every * every:06d}.pose.txt"
+    if not last.is_file():
+        # the record first: a render cut short is started again, whatever it says
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic.write_json(record, {"scene": s.scene})
+        synthetic.render_sequence(
+            folder, len(walk), *s.render_size, seed=0, every=every, trajectory=walk, scene_options=SCENES[s.scene]
+        )
+        return
     poses = sorted(folder.glob("frame-*.pose.txt"))
+    # a walk rendered before scenes were recorded is in the room
+    scene = json.loads(record.read_text())["scene"] if record.is_file() else "room"
     same = (
-        len(poses) == len(walk)
+        scene == s.scene
+        and len(poses) == len(walk[::every])
         and image_size_from_header(folder / "frame-000000.color.png") == tuple(s.render_size)
-        and np.allclose([np.loadtxt(f) for f in poses], walk, atol=1e-6)
+        and np.allclose([np.loadtxt(f) for f in poses], walk[::every], atol=1e-6)
     )
     if not same:
         raise InputError(
             f"{folder} holds a walk rendered with other settings (frames, size, rotation or translation "
-            "per frame) than this experiment's; use another OUT for it"
+            f"per frame, scene) than this experiment's; use another OUT for it"
         )
 
 
@@ -151,19 +174,12 @@ def prepare_data(
             walk = synthetic.handheld_trajectory(s.frames, 0, s.rot_deg_per_frame, s.trans_m_per_frame)
             if name == "room-mirrored":
                 walk = synthetic.mirror_sideways(walk)
-            if (folder / f"frame-{s.frames - 1:06d}.pose.txt").is_file():
-                _check_rendered_walk(folder, walk, s)
-            else:
-                synthetic.render_sequence(folder, s.frames, *s.render_size, seed=0, trajectory=walk)
+            _render_walk(folder, walk, s)
         # one walk: its folder; both: the folder of both sequences
         frames = data / "frames" / WALKS[s.walk][0] if len(WALKS[s.walk]) == 1 else data / "frames"
     if eval_frames is None:
         eval_frames = out / "heldout"
-        if not (eval_frames / f"frame-{(s.heldout_frames - 1) * 2:06d}.pose.txt").is_file():
-            walk = synthetic.handheld_trajectory(2 * s.heldout_frames, seed=7)
-            synthetic.render_sequence(
-                eval_frames, 2 * s.heldout_frames, *s.render_size, seed=0, every=2, trajectory=walk
-            )
+        _render_walk(eval_frames, synthetic.handheld_trajectory(2 * s.heldout_frames, seed=7), s, every=2)
     paths = {"frames": Path(frames), "eval": Path(eval_frames)}
     for name, rectify in (("rectified", True), ("raw", False)):
         paths[name] = data / f"{name}{suffix}"
@@ -419,6 +435,7 @@ def run_comparison(
 
     # runs made with the same settings are kept, whatever arms and seeds that experiment had
     def training_settings(values: dict[str, Any]) -> dict[str, Any]:
+        values = {"scene": "room", **values}  # recorded before there was a choice of scene
         return {k: v for k, v in values.items() if k not in ("arms", "seeds")}
 
     same = training_settings(previous.get("settings", {})) == training_settings(json.loads(json.dumps(asdict(s))))
