@@ -14,6 +14,13 @@ pairs' rotation. It trains the raw arm (recipe ``sc-pairs``, the experiment's se
 on it into ``OUT/raw-zoomed/runs/`` and prints the held-out AbsRel beside the experiment's raw and
 rectified runs, with the disparity correlation, the yaw the pose network reproduces and the
 reversal. Writes ``OUT/raw-zoomed/results.json``.
+
+``--turned`` makes ``OUT/rendered-turn`` instead: each rectified pair with its frames rendered
+again through the turned cameras (the source pose turned by the stored R0 / R1, at the source size,
+then the same ``warp_image`` without rotation), so they hold the rectified pairs' geometry, turn
+included, but none of the resampling of the rotation. Where it trains like the rectified arm, the
+turn's geometry is what sets that arm apart from ``raw-zoomed``; where it trains like
+``raw-zoomed``, the resampling of the turned frames is.
 """
 
 from __future__ import annotations
@@ -27,18 +34,31 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from weakrect import synthetic
 from weakrect.dataset.manifest import load_manifest, write_manifest
 from weakrect.dataset.shards import pair_groups
 from weakrect.io import atomic
 from weakrect.io.frames import read_frame_strict
 from weakrect.preprocess import PreprocessConfig
 from weakrect.preprocess.rectify import warp_image
-from weakrect.train.experiment import ExperimentSettings, run_one
+from weakrect.train.experiment import SCENES, ExperimentSettings, run_one
 
 
-def zoomed_raw_dataset(rectified: Path, frames: Path, out: Path) -> Path:
+def _turned_frame(frames: Path, name: str, R_i: np.ndarray, K_source: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The rendered frame ``name`` of ``frames`` rendered again with its camera turned by R_i (X' = R_i X,
+    the pipeline's convention), at the source size and intrinsics, in the room it was rendered in."""
+    record = frames / "render.json"
+    scene_name = json.loads(record.read_text())["scene"] if record.is_file() else "room"
+    scene = synthetic.make_scene(0, **SCENES[scene_name])
+    T_wc = np.loadtxt(frames / name.replace(".color.png", ".pose.txt"))
+    T_wc[:3, :3] = T_wc[:3, :3] @ R_i.T
+    return synthetic.render_frame(scene, T_wc, K_source, *size)[0]
+
+
+def zoomed_raw_dataset(rectified: Path, frames: Path, out: Path, turned: bool = False) -> Path:
     """Copy of the ``rectified`` dataset whose pairs are re-rendered from ``frames`` with their stored
-    intrinsics and no rotation (written beside ``out`` and renamed when complete)."""
+    intrinsics and no rotation (``turned``: rendered through the turned cameras, their rotation
+    kept; written beside ``out`` and renamed when complete)."""
     if (out / "manifest.json").is_file():
         return out
     partial = out.with_name(out.name + ".partial")
@@ -46,6 +66,7 @@ def zoomed_raw_dataset(rectified: Path, frames: Path, out: Path) -> Path:
     shutil.copytree(rectified, partial)
     manifest = load_manifest(partial)
     config = PreprocessConfig.from_dict(manifest["config"]).rectify
+    source_size = read_frame_strict(next(iter(sorted(frames.glob("frame-*.color.png"))))).shape[1::-1]
     for shard in sorted((partial / "shards").glob("*.h5")):
         with h5py.File(shard, "r+") as h5:
             for name in pair_groups(h5):
@@ -53,20 +74,21 @@ def zoomed_raw_dataset(rectified: Path, frames: Path, out: Path) -> Path:
                 K, K_source = g["K"][()], g["K_source"][()]
                 height, width = g["image0"].shape[:2]
                 for i in (0, 1):
-                    source = read_frame_strict(frames / g.attrs[f"frame{i}"])
+                    name = g.attrs[f"frame{i}"]
+                    if turned:
+                        source = _turned_frame(frames, name, g[f"R{i}"][()], K_source, source_size)
+                        stored = ()  # R_i and H_i stay the rectified pair's
+                    else:
+                        source = read_frame_strict(frames / name)
+                        stored = ((f"R{i}", np.eye(3)), (f"H{i}", K @ np.linalg.inv(K_source)))
                     image = warp_image(source, K_source, None, np.eye(3), K, (width, height), config)
-                    for key, value in (
-                        (f"image{i}", image),
-                        (f"R{i}", np.eye(3)),
-                        (f"H{i}", K @ np.linalg.inv(K_source)),
-                    ):
+                    for key, value in ((f"image{i}", image), *stored):
                         chunks = value.shape if key.startswith("image") else None
                         compression = g[key].compression
                         del g[key]
                         g.create_dataset(key, data=value, chunks=chunks, compression=compression)
-    manifest["derived"] = (
-        f"bench/raw_zoomed.py: the pairs of {rectified} re-rendered with their stored K and no rotation"
-    )
+    how = "through their turned cameras" if turned else "with their stored K and no rotation"
+    manifest["derived"] = f"bench/raw_zoomed.py: the pairs of {rectified} re-rendered {how}"
     write_manifest(partial, manifest)
     shutil.rmtree(out, ignore_errors=True)
     partial.rename(out)
@@ -77,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out", type=Path, help="a finished `weakrect experiment OUT` on the rendered walk")
     ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--turned", action="store_true", help="render the pairs through the turned cameras")
     args = ap.parse_args(argv)
     results = json.loads((args.out / "results.json").read_text())
     saved = results["settings"]
@@ -87,13 +110,14 @@ def main(argv: list[str] | None = None) -> int:
         **{**saved, "arms": ("raw",), "seeds": seeds, "render_size": tuple(saved["render_size"])}
     )
     data = results["data"]
-    zoomed = zoomed_raw_dataset(Path(data["rectified"]), Path(data["frames"]), args.out / "raw-zoomed" / "data")
+    name = "rendered-turn" if args.turned else "raw-zoomed"
+    zoomed = zoomed_raw_dataset(Path(data["rectified"]), Path(data["frames"]), args.out / name / "data", args.turned)
     rows = []
     for seed in settings.seeds:
-        run = run_one(args.out / "raw-zoomed", "raw", seed, {"raw": zoomed, "eval": Path(data["eval"])}, settings, None)
-        run["arm"] = "raw-zoomed"
+        run = run_one(args.out / name, "raw", seed, {"raw": zoomed, "eval": Path(data["eval"])}, settings, None)
+        run["arm"] = name
         rows.append(run)
-        atomic.write_json(args.out / "raw-zoomed" / "results.json", rows)
+        atomic.write_json(args.out / name / "results.json", rows)
     print("arm | seed | AbsRel | constant | disp corr | yaw gain | t rev")
     for r in [r for r in results["runs"] if r["arm"] in ("raw", "rectified")] + rows:
         if r["seed"] not in settings.seeds:
@@ -105,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['disparity_corr']:+.3f} | {'-' if gain is None else format(gain, '.2f')} | "
             f"{m['translation']['reversal']:+.2f}"
         )
-    print(f"wrote {args.out / 'raw-zoomed' / 'results.json'}")
+    print(f"wrote {args.out / name / 'results.json'}")
     return 0
 
 

@@ -478,3 +478,29 @@ def test_raw_zoomed_renders_the_rectified_pairs_cameras_without_the_turn(experim
     assert np.all(errors["truth"] < 0.5 * errors["no motion"]), errors
     assert np.median(errors["truth"]) < 0.95 * np.median(errors["constant depth"]), errors
     assert raw_zoomed.zoomed_raw_dataset(out / "data" / "rectified", frames, tmp_path / "zoomed") == zoomed  # kept
+
+
+def test_raw_zoomed_turned_renders_the_rectified_pairs_through_their_turned_cameras(experiment, tmp_path):
+    """bench/raw_zoomed.py --turned: each rectified pair rendered again through its turned cameras
+    (the source pose turned by the stored R_i) matches the pipeline's warped frames to a fraction of
+    a grey level, far closer than the pair without the turn, and keeps the stored R0 / R1."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    import raw_zoomed
+
+    import weakrect
+
+    out, _ = experiment
+    frames = out / "data" / "frames" / "room"
+    rectified = out / "data" / "rectified"
+    turned = raw_zoomed.zoomed_raw_dataset(rectified, frames, tmp_path / "turned", turned=True)
+    assert "turned cameras" in json.loads((turned / "manifest.json").read_text())["derived"]
+    with weakrect.open_dataset(turned) as t, weakrect.open_dataset(rectified) as r:
+        assert len(t) == len(r)
+        gaps = []
+        for a, b in zip(t, r):
+            np.testing.assert_array_equal(a.R0, b.R0)
+            np.testing.assert_array_equal(a.R1, b.R1)
+            assert not np.allclose(b.R0, np.eye(3), atol=1e-4)
+            gaps.append([np.abs(x.astype(float) - y).mean() for x, y in ((a.image0, b.image0), (a.image1, b.image1))])
+    # frames rendered through the turned camera, or warped into it: the same pixels up to resampling
+    assert np.median(gaps) < 1.0 and np.max(gaps) < 3.0, gaps
