@@ -134,7 +134,28 @@ def test_a_rerun_keeps_the_finished_runs(experiment):
     # another choice of arms with the same training settings reuses their runs too
     fewer = run_comparison(out, replace(TINY, arms=("rectified",)))
     assert fewer["runs"] == [r for r in results["runs"] if r["arm"] == "rectified"]
+    assert set(fewer["summary"]["arms"]) == {"rectified"}
+    # and forgets none of the others: they are kept aside and come back with their arms
+    assert fewer["other_runs"] == [r for r in results["runs"] if r["arm"] != "rectified"]
+    assert run_comparison(out, TINY)["runs"] == results["runs"]
     assert {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/model.pt")} == stamps
+
+
+def test_a_rerun_with_more_steps_continues_the_runs_on_the_remade_datasets(tmp_path):
+    """A rerun remakes the datasets (``preprocess`` reusing every shard rewrites their manifests), and
+    its runs continue from their last checkpoint: a longer experiment in the same OUT trains only
+    the steps it adds."""
+    s = replace(TINY, arms=("rectified",))
+    first = run_comparison(tmp_path / "o", s)["runs"][0]
+    longer = run_comparison(tmp_path / "o", replace(s, steps=6))["runs"][0]
+    assert (first["steps"], longer["steps"]) == (4, 6)
+    assert longer["curve"]["step"] == [2, 4, 6]
+    assert longer["curve"]["abs_rel"][:2] == first["curve"]["abs_rel"]  # scored once, kept
+    rows = [
+        json.loads(r) for r in (tmp_path / "o" / "runs" / "rectified-seed0" / "metrics.jsonl").read_text().splitlines()
+    ]
+    logged = [r["step"] for r in rows if r.get("split") == "train"]  # every 10th step, the first and the last
+    assert logged == sorted(set(logged)) and logged[0] == 1 and 4 in logged and logged[-1] == 6, logged
 
 
 def test_unknown_arms_are_refused(tmp_path):

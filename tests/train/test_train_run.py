@@ -102,6 +102,30 @@ def test_resume_continues_the_same_run(synth, trained, tmp_path):
         train(_config(synth, tmp_path / "nothing", steps=2, resume=True))
 
 
+def test_resume_survives_a_rerun_of_preprocess_but_not_other_pairs(synth, tmp_path):
+    """A rerun of ``preprocess`` that reuses every shard rewrites the manifest (the time it was
+    written, the matching engine ``auto`` picked): the run still resumes, as an interrupted
+    ``weakrect experiment`` does after remaking its datasets; a dataset of other pairs is refused."""
+    import shutil
+
+    from weakrect.dataset.manifest import load_manifest, write_manifest
+
+    data = tmp_path / "data"
+    shutil.copytree(synth["dataset"], data)
+    run = tmp_path / "run"
+    train(_config(synth, run, steps=2, datasets=[str(data)]))
+    manifest = load_manifest(data)
+    assert "fingerprint" in manifest
+    manifest["created"] = "2030-01-01T00:00:00Z"
+    manifest["options"] = {**manifest.get("options", {}), "matcher": "int8"}
+    write_manifest(data, manifest)
+    assert train(_config(synth, run, steps=3, resume=True, datasets=[str(data)])).step == 3
+    manifest["fingerprint"] = "0" * 16  # made by another configuration or from other frames
+    write_manifest(data, manifest)
+    with pytest.raises(ConfigError, match="other datasets"):
+        train(_config(synth, run, steps=4, resume=True, datasets=[str(data)]))
+
+
 def test_ctrl_c_saves_a_checkpoint_before_exiting(synth, tmp_path):
     run = tmp_path / "run"
     before = signal.getsignal(signal.SIGINT)

@@ -424,7 +424,9 @@ def run_comparison(
     ``on_run(index, count, arm, seed)`` is called before each run still to do (index among them);
     finished runs are read back from
     ``OUT/results.json`` (those of any earlier experiment in OUT with the same training settings), so an
-    interrupted experiment continues where it stopped and another arm or seed adds to it.
+    interrupted experiment continues where it stopped and another arm or seed adds to it. ``runs``
+    and the summary hold this call's arms and seeds; ``other_runs`` keeps the finished runs of the
+    others, so that a call with fewer arms or seeds forgets none.
     """
     s = settings or ExperimentSettings()
     s.validate()
@@ -439,10 +441,13 @@ def run_comparison(
         return {k: v for k, v in values.items() if k not in ("arms", "seeds")}
 
     same = training_settings(previous.get("settings", {})) == training_settings(json.loads(json.dumps(asdict(s))))
-    done = {(r["arm"], r["seed"]): r for r in previous.get("runs", [])} if same else {}
+    finished = previous.get("runs", []) + previous.get("other_runs", [])
+    done = {(r["arm"], r["seed"]): r for r in finished} if same else {}
     flows = previous.get("flows") if same and previous.get("flows") else flow_profile(data["frames"], s.every)
     plan = [(arm, seed) for seed in s.seeds for arm in s.arms]
     todo = [key for key in plan if key not in done]
+    # finished runs of other arms or seeds with these settings: kept, outside this run's summary
+    others = [run for key, run in done.items() if key not in plan]
     runs = []
     for arm, seed in plan:
         if (arm, seed) not in done:
@@ -460,6 +465,7 @@ def run_comparison(
             "data": {k: str(v) for k, v in data.items()},
             "flows": flows,
             "runs": runs,
+            "other_runs": others,
             "summary": summarise(runs),
         }
         atomic.write_json(out / "results.json", results)

@@ -12,7 +12,10 @@ A plain PyTorch loop. One run lives in one folder::
     RUN/checkpoints/step_XXXXXXX.pt with keep_checkpoints, a copy at every checkpoint
 
 Ctrl-C finishes the step under way, writes ``last.pt`` and then raises KeyboardInterrupt; a second
-Ctrl-C stops at once. ``resume`` continues from ``last.pt`` with the step count going on.
+Ctrl-C stops at once. ``resume`` continues from ``last.pt`` with the step count going on, on the
+same datasets: the same pairs by their manifests (preprocess's fingerprint of its configuration and
+inputs, the shards and the pair count), so a dataset remade by a rerun of ``preprocess`` that reused
+every shard still resumes.
 """
 
 from __future__ import annotations
@@ -204,8 +207,21 @@ def checkpoint_weights(ckpt: dict[str, Any]) -> dict[str, torch.Tensor]:
     return ckpt.get("weights", ckpt.get("model"))
 
 
+# the manifest entries that decide a dataset's pairs: not when it was written, nor which matching
+# engine (identical matches) or how long a rerun of preprocess that reused every shard took
+_DATASET_IDENTITY = ("format", "version", "fingerprint", "num_pairs", "shards", "derived")
+
+
 def _dataset_fingerprints(datasets: list[str]) -> list[dict[str, str]]:
-    return [{"path": str(Path(d).resolve()), "fingerprint": fingerprint(load_manifest(d))} for d in datasets]
+    rows = []
+    for d in datasets:
+        manifest = load_manifest(d)
+        identity = {k: manifest.get(k) for k in _DATASET_IDENTITY} if "fingerprint" in manifest else manifest
+        # "manifest": the whole manifest's, what checkpoints recorded before (still accepted by --resume)
+        rows.append(
+            {"path": str(Path(d).resolve()), "fingerprint": fingerprint(identity), "manifest": fingerprint(manifest)}
+        )
+    return rows
 
 
 def checkpoint_config(ckpt: dict[str, Any]) -> TrainConfig:
@@ -231,7 +247,10 @@ def _check_resumable(ckpt: dict[str, Any], cfg: TrainConfig, datasets: list[dict
         raise ConfigError(
             f"--resume with different training settings ({detail}); use the run's own settings or a new --out"
         )
-    if [d["fingerprint"] for d in ckpt.get("datasets", [])] != [d["fingerprint"] for d in datasets]:
+    trained = [d["fingerprint"] for d in ckpt.get("datasets", [])]
+    if len(trained) != len(datasets) or any(
+        fp not in (d["fingerprint"], d["manifest"]) for fp, d in zip(trained, datasets)
+    ):
         raise ConfigError("--resume with other datasets than the run was trained on")
 
 
