@@ -94,7 +94,7 @@ def test_the_pairs_coupling_and_the_depth_structure_are_recorded(experiment):
 
 def test_the_training_frames_flow_profile_is_recorded(experiment):
     """``results["flows"]``: ``weakrect stats`` on the rendered walk's key frames (its exact depth and
-    poses), the rotation against the depth parallax that decides whether a raw arm can learn depth."""
+    poses), and the rotation against the depth parallax."""
     from weakrect.stats import compute_stats
 
     out, results = experiment

@@ -194,8 +194,9 @@ def flow_profile(frames: str | Path, every: int) -> dict[str, Any]:
     truth where they have it, else their matches): the pairs' mean rotational and translational flow
     and depth parallax (the translational flow no single depth explains), in source pixels, and
     ``rotation_over_parallax``, the rotational flow the raw arm's pose network must account for
-    against the flow its depth network learns from (README: the raw arm beat constant depth where it
-    was about 6, on the 7-Scenes excerpt and the walk turning 0.10 deg a frame, and not at 13 or 26)."""
+    against the flow its depth network learns from (README, "How much the walk turns": it does not
+    decide alone whether the raw arm learns depth; in the cluttered room at 5.2 its depth stayed
+    inverted)."""
     from ..stats import compute_stats
 
     st = compute_stats(frames, every=every)
