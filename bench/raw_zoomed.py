@@ -38,18 +38,17 @@ from weakrect import synthetic
 from weakrect.dataset.manifest import load_manifest, write_manifest
 from weakrect.dataset.shards import pair_groups
 from weakrect.io import atomic
-from weakrect.io.frames import read_frame_strict
+from weakrect.io.frames import image_size_from_header, read_frame_strict
 from weakrect.preprocess import PreprocessConfig
 from weakrect.preprocess.rectify import warp_image
-from weakrect.train.experiment import SCENES, ExperimentSettings, run_one
+from weakrect.train.experiment import SCENES, ExperimentSettings, rendered_scene, run_one
 
 
-def _turned_frame(frames: Path, name: str, R_i: np.ndarray, K_source: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """The rendered frame ``name`` of ``frames`` rendered again with its camera turned by R_i (X' = R_i X,
-    the pipeline's convention), at the source size and intrinsics, in the room it was rendered in."""
-    record = frames / "render.json"
-    scene_name = json.loads(record.read_text())["scene"] if record.is_file() else "room"
-    scene = synthetic.make_scene(0, **SCENES[scene_name])
+def _turned_frame(
+    scene: synthetic.Scene, frames: Path, name: str, R_i: np.ndarray, K_source: np.ndarray, size: tuple[int, int]
+) -> np.ndarray:
+    """The rendered frame ``name`` of ``frames`` rendered again in ``scene`` with its camera turned by
+    R_i (X' = R_i X, the pipeline's convention), at the source size and intrinsics."""
     T_wc = np.loadtxt(frames / name.replace(".color.png", ".pose.txt"))
     T_wc[:3, :3] = T_wc[:3, :3] @ R_i.T
     return synthetic.render_frame(scene, T_wc, K_source, *size)[0]
@@ -66,7 +65,9 @@ def zoomed_raw_dataset(rectified: Path, frames: Path, out: Path, turned: bool = 
     shutil.copytree(rectified, partial)
     manifest = load_manifest(partial)
     config = PreprocessConfig.from_dict(manifest["config"]).rectify
-    source_size = read_frame_strict(next(iter(sorted(frames.glob("frame-*.color.png"))))).shape[1::-1]
+    if turned:  # the room the walk was rendered in, and its frames' size
+        scene = synthetic.make_scene(0, **SCENES[rendered_scene(frames)])
+        source_size = image_size_from_header(next(iter(sorted(frames.glob("frame-*.color.png")))))
     for shard in sorted((partial / "shards").glob("*.h5")):
         with h5py.File(shard, "r+") as h5:
             for name in pair_groups(h5):
@@ -76,7 +77,7 @@ def zoomed_raw_dataset(rectified: Path, frames: Path, out: Path, turned: bool = 
                 for i in (0, 1):
                     name = g.attrs[f"frame{i}"]
                     if turned:
-                        source = _turned_frame(frames, name, g[f"R{i}"][()], K_source, source_size)
+                        source = _turned_frame(scene, frames, name, g[f"R{i}"][()], K_source, source_size)
                         stored = ()  # R_i and H_i stay the rectified pair's
                     else:
                         source = read_frame_strict(frames / name)

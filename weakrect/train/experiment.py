@@ -129,27 +129,31 @@ def _preprocess_config(s: ExperimentSettings, rectify: bool) -> PreprocessConfig
     )
 
 
+def rendered_scene(folder: Path) -> str:
+    """The scene (a key of ``SCENES``) a walk in ``folder`` was rendered in, by its ``render.json``; a
+    walk rendered before scenes were recorded is in the room."""
+    record = folder / "render.json"
+    return json.loads(record.read_text())["scene"] if record.is_file() else "room"
+
+
 def _render_walk(folder: Path, walk: np.ndarray, s: ExperimentSettings, every: int = 1) -> None:
     """Render ``walk`` (every ``every``-th frame) into ``folder`` in the settings' scene, or check the
     walk rendered there earlier: one rendered with other settings (its poses, its size or its scene
     differ) is refused, as its datasets and runs would be mistaken for this walk's."""
     from ..io.frames import image_size_from_header
 
-    record = folder / "render.json"
     last = folder / f"frame-{(len(walk) - 1) // every * every:06d}.pose.txt"
     if not last.is_file():
         # the record first: a render cut short is started again, whatever it says
         folder.mkdir(parents=True, exist_ok=True)
-        atomic.write_json(record, {"scene": s.scene})
+        atomic.write_json(folder / "render.json", {"scene": s.scene})
         synthetic.render_sequence(
             folder, len(walk), *s.render_size, seed=0, every=every, trajectory=walk, scene_options=SCENES[s.scene]
         )
         return
     poses = sorted(folder.glob("frame-*.pose.txt"))
-    # a walk rendered before scenes were recorded is in the room
-    scene = json.loads(record.read_text())["scene"] if record.is_file() else "room"
     same = (
-        scene == s.scene
+        rendered_scene(folder) == s.scene
         and len(poses) == len(walk[::every])
         and image_size_from_header(folder / "frame-000000.color.png") == tuple(s.render_size)
         and np.allclose([np.loadtxt(f) for f in poses], walk[::every], atol=1e-6)
@@ -157,7 +161,7 @@ def _render_walk(folder: Path, walk: np.ndarray, s: ExperimentSettings, every: i
     if not same:
         raise InputError(
             f"{folder} holds a walk rendered with other settings (frames, size, rotation or translation "
-            f"per frame, scene) than this experiment's; use another OUT for it"
+            "per frame, scene) than this experiment's; use another OUT for it"
         )
 
 
