@@ -24,7 +24,7 @@ import cv2
 import h5py
 
 from weakrect.dataset import shards
-from weakrect.train.experiment import ExperimentSettings, run_comparison
+from weakrect.train.experiment import ExperimentSettings, frame_sizes, run_comparison, training_size
 
 
 def blur_dataset(path: Path, sigma: float) -> int:
@@ -59,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
             shutil.copytree(src / "data" / name, args.out / "data" / name)
             print(f"{name}: {blur_dataset(args.out / 'data' / name, args.sigma)} images blurred", flush=True)
         shutil.copytree(src / "heldout", args.out / "heldout")
-        scale = settings.render_size[0] / settings.width  # the held-out frames are at the render size
+        # the held-out frames are at the render size
+        scale = settings.render_size[0] / training_size(frame_sizes(None, settings), settings)[0]
         for png in sorted((args.out / "heldout").glob("*.color.png")):
             cv2.imwrite(str(png), cv2.GaussianBlur(cv2.imread(str(png)), (0, 0), args.sigma * scale))
         done.write_text(f"{args.sigma}\n")

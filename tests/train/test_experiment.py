@@ -525,3 +525,63 @@ def test_raw_zoomed_turned_renders_the_rectified_pairs_through_their_turned_came
             gaps.append([np.abs(x.astype(float) - y).mean() for x, y in ((a.image0, b.image0), (a.image1, b.image1))])
     # frames rendered through the turned camera, or warped into it: the same pixels up to resampling
     assert np.median(gaps) < 1.0 and np.max(gaps) < 3.0, gaps
+
+
+def _blank_sequence(folder: Path, size: tuple[int, int], frames: int = 3) -> Path:
+    import cv2
+
+    folder.mkdir(parents=True)
+    w, h = size
+    np.savetxt(folder / "camera-intrinsics.txt", [[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]])
+    for i in range(frames):
+        cv2.imwrite(str(folder / f"frame-{i:06d}.color.png"), np.full((h, w, 3), 100, np.uint8))
+    return folder
+
+
+def test_the_pairs_size_follows_the_frames_aspect_unless_given(tmp_path):
+    """Without --width / --height the pairs keep the frames' aspect at 96 px on the short side (the
+    rendered walk: 128x96, as before); a size, given or chosen, that would stretch some sequence's
+    frames past the filter's aspect limit (every pair rejected as aspect_distorted) is refused,
+    naming the sequence and a size that fits it."""
+    from weakrect.errors import InputError
+    from weakrect.train.experiment import frame_sizes, training_size
+
+    auto = ExperimentSettings()
+    assert training_size(frame_sizes(None, auto), auto) == (128, 96)
+    assert training_size({"a": (640, 480)}, auto) == (128, 96)
+    assert training_size({"kitti": (1242, 375)}, auto) == (320, 96)
+    assert training_size({"phone": (1080, 1920)}, auto) == (96, 168)
+    assert training_size({"a": (1920, 1080), "b": (1280, 720)}, auto) == (168, 96)
+    with pytest.raises(InputError, match=r"stored at 168x96 .* c \(640x480: try --width 128 --height 96\)"):
+        training_size({"a": (1920, 1080), "b": (1280, 720), "c": (640, 480)}, auto)  # most are 16:9
+    given = replace(auto, width=160, height=128)
+    assert training_size({"a": (640, 480)}, given) == (160, 128)  # stretched 6.7 %: within the limit
+    with pytest.raises(InputError, match=r"kitti \(1242x375: try --width 320 --height 96\)"):
+        training_size({"a": (640, 480), "kitti": (1242, 375)}, given)
+
+    root = tmp_path / "frames"
+    _blank_sequence(root / "wide", (312, 96))
+    _blank_sequence(root / "wide2", (624, 192))
+    _blank_sequence(root / "square", (96, 96))
+    sizes = frame_sizes(root, auto)
+    assert sizes == {"wide": (312, 96), "wide2": (624, 192), "square": (96, 96)}
+    with pytest.raises(InputError, match=r"square \(96x96: try --width 96 --height 96\)"):
+        training_size(sizes, auto)  # the aspect of most sequences decides; the square one cannot fit it
+
+    # the command refuses before anything is written
+    runner = CliRunner()
+    out = tmp_path / "out"
+    args = ["experiment", str(out), "--frames", str(root / "wide"), "--eval", str(root / "wide")]
+    result = runner.invoke(main, [*args, "--width", "128", "--height", "96"])
+    assert result.exit_code == 2 and "try --width 312 --height 96" in result.output, result.output
+    assert not out.exists()
+    one = runner.invoke(main, [*args, "--width", "128"])
+    assert one.exit_code == 2 and "give both --width and --height" in one.output
+
+
+def test_an_input_without_a_kept_pair_is_refused_with_the_reasons(tmp_path):
+    from weakrect.errors import InputError
+
+    frames = _blank_sequence(tmp_path / "blank", (128, 96), frames=11)  # key frames 0, 5, 10: 3 pairs
+    with pytest.raises(InputError, match=r"no pair of .* was kept \(3 candidates: 3 too_few_matches;"):
+        run_comparison(tmp_path / "out", ExperimentSettings(threads=1), frames, frames)

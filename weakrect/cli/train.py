@@ -293,8 +293,14 @@ def _ints(value: str) -> tuple[int, ...]:
 @click.option("--seeds", default="0,1", show_default=True, help="Seeds, comma-separated; every arm trains with each.")
 @click.option("--steps", type=click.IntRange(min=1), default=300, show_default=True, help="Optimiser steps per run.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True)
-@click.option("--width", type=click.IntRange(min=32), default=128, show_default=True)
-@click.option("--height", type=click.IntRange(min=32), default=96, show_default=True)
+@click.option(
+    "--width",
+    type=click.IntRange(min=32),
+    default=None,
+    show_default="96 px on the frames' short side, the other at their aspect: 128x96 for the rendered walk",
+    help="Width of the stored and trained pairs, px (with --height).",
+)
+@click.option("--height", type=click.IntRange(min=32), default=None, help="Height of the pairs, px (with --width).")
 @click.option(
     "--eval-every",
     type=click.IntRange(min=1),

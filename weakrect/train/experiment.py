@@ -38,7 +38,7 @@ import math
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,7 @@ from .. import synthetic
 from ..errors import ConfigError, InputError
 from ..io import atomic
 from ..preprocess import PreprocessConfig, preprocess
+from ..preprocess.filters import FilterConfig
 from .config import ARN_RECIPE, PAIR_RECIPE, resolve_train_config
 from .evaluate import METRICS, evaluate, motion_agreement
 from .trainer import MODEL, train
@@ -76,8 +77,10 @@ class ExperimentSettings:
     seeds: tuple[int, ...] = (0, 1)
     steps: int = 300
     batch_size: int = 8
-    width: int = 128
-    height: int = 96
+    # the pairs' stored and trained size; None: SHORT_SIDE px on the short side, the long side at the
+    # frames' aspect (128x96 for the rendered walk's 320x240), see training_size
+    width: int | None = None
+    height: int | None = None
     eval_every: int = 50  # steps between held-out evaluations (the curves)
     eval_stride: int = 2  # every n-th held-out frame
     # the rendered walk: a handheld camera at 30 Hz turns more than it moves, as NYUv2's does (key
@@ -115,6 +118,73 @@ class ExperimentSettings:
             raise ConfigError("the experiment needs every >= 1 and k >= 1")
         if not self.seeds or self.steps < 1 or self.eval_every < 1:
             raise ConfigError("the experiment needs at least one seed, --steps >= 1 and --eval-every >= 1")
+        if (self.width is None) != (self.height is None) or min(self.width or 32, self.height or 32) < 32:
+            raise ConfigError("give both --width and --height (each at least 32 px), or neither")
+
+
+SHORT_SIDE = 96  # px: the trained size's short side when none is given
+
+
+def training_size(frame_sizes: dict[str, tuple[int, int]], s: ExperimentSettings) -> tuple[int, int]:
+    """The size the pairs are stored and trained at: ``s.width`` x ``s.height`` when given, else
+    ``SHORT_SIDE`` px on the short side and the long side at the frames' aspect, rounded to 8 px
+    (640x480 and 320x240: 128x96; 1242x375: 320x96; 1920x1080: 168x96; 1080x1920: 96x168).
+
+    ``frame_sizes``: each sequence's (width, height); without a size given, the aspect most of them
+    share decides it. Every sequence's frames must fit the size within the preprocess filter's
+    aspect limit, or all its pairs would be rejected as ``aspect_distorted``: raises InputError
+    naming the sequences that do not, and a size that would fit each.
+    """
+    if not frame_sizes:
+        raise InputError("no frames to size the training pairs by")
+    limit = FilterConfig(**_FILTER).max_aspect_distortion
+
+    def fitting(size: tuple[int, int]) -> tuple[int, int]:
+        w, h = size
+        if w >= h:
+            return max(32, int(round(SHORT_SIDE * w / h / 8)) * 8), SHORT_SIDE
+        return SHORT_SIDE, max(32, int(round(SHORT_SIDE * h / w / 8)) * 8)
+
+    def stretch(size: tuple[int, int], target: tuple[int, int]) -> float:
+        sx, sy = target[0] / size[0], target[1] / size[1]
+        return max(sx, sy) / min(sx, sy) - 1.0
+
+    if s.width is not None and s.height is not None:
+        target = (s.width, s.height)
+    else:
+        # the aspect of most sequences (by name order on a tie)
+        aspects = [round(w / h, 2) for w, h in frame_sizes.values()]
+        common = max(sorted(set(aspects)), key=aspects.count)
+        target = fitting(next(size for size, a in zip(frame_sizes.values(), aspects) if a == common))
+    bad = {name: size for name, size in frame_sizes.items() if stretch(size, target) > limit}
+    if bad:
+        listed = ", ".join(
+            f"{name} ({w}x{h}: try --width {fitting((w, h))[0]} --height {fitting((w, h))[1]})"
+            for name, (w, h) in sorted(bad.items())
+        )
+        raise InputError(
+            f"pairs stored at {target[0]}x{target[1]} would stretch the frames of {listed} by more than the "
+            f"filter's {limit:.0%} (filter.max_aspect_distortion), so every pair would be rejected; the "
+            "experiment trains every sequence at one size: give a --width / --height that fits, or run "
+            "sequences of another aspect in their own experiment"
+        )
+    return target
+
+
+def frame_sizes(frames: str | Path | None, s: ExperimentSettings) -> dict[str, tuple[int, int]]:
+    """Each trained-on sequence's frame size: the rendered walk's, or read from the headers of
+    ``frames`` (a user's sequences, validated as ``preprocess`` does: InputError when bad)."""
+    if frames is None:
+        return {name: tuple(s.render_size) for name in WALKS[s.walk]}
+    from ..io.sequences import discover_sequences
+    from ..preprocess.driver import plan_sequences
+
+    plans = plan_sequences(discover_sequences(frames), s.every)
+    return {p.sequence.name: tuple(p.image_size) for p in plans if p.image_size is not None}
+
+
+# 320x240 renders hold fewer features than full-size frames
+_FILTER = {"min_matches": 40, "min_inliers": 30}
 
 
 def _preprocess_config(s: ExperimentSettings, rectify: bool) -> PreprocessConfig:
@@ -122,8 +192,7 @@ def _preprocess_config(s: ExperimentSettings, rectify: bool) -> PreprocessConfig
         {
             "sampling": {"every": s.every, "k": s.k},
             "rectify": {"width": s.width, "height": s.height, "rectify": rectify},
-            # 320x240 renders hold fewer features than full-size frames
-            "filter": {"min_matches": 40, "min_inliers": 30},
+            "filter": _FILTER,
             "execution": {"jobs": 2},
         }
     )
@@ -189,7 +258,12 @@ def prepare_data(
         paths[name] = data / f"{name}{suffix}"
         manifest = preprocess(frames, paths[name], _preprocess_config(s, rectify))
         if manifest["num_pairs"] == 0:
-            raise InputError(f"no pair of {frames} was kept; the comparison needs training pairs")
+            totals = manifest["totals"]
+            why = ", ".join(f"{n} {reason}" for reason, n in totals["rejected"].items() if n)
+            raise InputError(
+                f"no pair of {frames} was kept ({totals['candidate_pairs']} candidates: {why or 'none rejected'}; "
+                f"{paths[name]}/manifest.json has them by sequence); the comparison needs training pairs"
+            )
     return paths
 
 
@@ -435,6 +509,8 @@ def run_comparison(
     """
     s = settings or ExperimentSettings()
     s.validate()
+    width, height = training_size(frame_sizes(frames, s), s)
+    s = replace(s, width=width, height=height)  # recorded so: a rerun compares the size it trained at
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     data = prepare_data(out, s, frames, eval_frames)
