@@ -131,6 +131,16 @@ def test_seven_scenes_frames(seven_scenes):
     assert valid.size > 0.5 * depth.size and 0.3 < np.median(valid) < 5
 
 
+def test_kitti_protocol_is_gargs_crop_at_256_per_metre_to_80_m():
+    kitti = PROTOCOLS["kitti"]
+    assert (kitti.depth_scale, kitti.min_depth, kitti.max_depth) == (256.0, 1e-3, 80.0)
+    mask = crop_mask((375, 1242), kitti.crop)
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    # monodepth2 / SC-Depth: (np.array([0.40810811, 0.99189189, 0.03594771, 0.96405229]) * (h, h, w, w)).astype(int)
+    assert (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1) == (153, 371, 44, 1197)
+    assert mask.sum() == (371 - 153) * (1197 - 44)
+
+
 def test_nyu_protocol_is_the_eigen_crop_at_5000_per_metre():
     nyu = PROTOCOLS["nyu"]
     assert (nyu.depth_scale, nyu.min_depth, nyu.max_depth) == (5000.0, 0.1, 10.0)

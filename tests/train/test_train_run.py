@@ -266,4 +266,5 @@ def test_train_and_eval_commands(synth, trained, tmp_path):
     ):
         assert shown in help_text
     eval_help = runner.invoke(eval_command, ["--help"], terminal_width=240).output
-    assert "--protocol [7scenes|nyu]" in eval_help and "[default: (the protocol's: 10); x>0]" in eval_help
+    assert "--protocol [7scenes|nyu|kitti]" in eval_help
+    assert "[default: (the protocol's: 10, kitti 80); x>0]" in eval_help

@@ -153,27 +153,28 @@ def print_train_summary(result: Any) -> None:
     type=click.Choice(list(PROTOCOLS)),
     default="7scenes",
     show_default=True,
-    help="Benchmark protocol: nyu (depth at 5000/m, 0.1-10 m, Eigen crop) or 7scenes (mm, 0.1-10 m).",
+    help="Benchmark protocol: nyu (depth at 5000/m, 0.1-10 m, Eigen crop), 7scenes (mm, 0.1-10 m) or kitti "
+    "(LiDAR depth PNGs at 256/m, 0.001-80 m, Garg crop).",
 )
 @click.option(
     "--max-depth",
     type=click.FloatRange(min=0, min_open=True),
     default=None,
-    show_default="the protocol's: 10",
+    show_default="the protocol's: 10, kitti 80",
     help="Ground truth beyond this (m) is ignored; predictions are capped at it.",
 )
 @click.option(
     "--min-depth",
     type=click.FloatRange(min=0),
     default=None,
-    show_default="the protocol's: 0.1",
+    show_default="the protocol's: 0.1, kitti 0.001",
     help="Ground truth below this (m) is ignored.",
 )
 @click.option(
     "--depth-scale",
     type=click.FloatRange(min=0, min_open=True),
     default=None,
-    show_default="the protocol's: 5000 nyu, 1000 7scenes",
+    show_default="the protocol's: 5000 nyu, 1000 7scenes, 256 kitti",
     help="Depth PNG units per metre.",
 )
 @click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True, help="Evaluate every n-th frame.")

@@ -9,7 +9,9 @@ baseline a trained model must beat.
 
 Protocols (``PROTOCOLS``): ``nyu``, SC-Depth's NYUv2 test (depth PNGs at 5000 units per metre,
 0.1-10 m, the Eigen crop rows 45:471, columns 41:601 of the 480x640 frame, scaled to other sizes);
-``7scenes`` (depth PNGs in millimetres, 0.1-10 m, the whole frame).
+``7scenes`` (depth PNGs in millimetres, 0.1-10 m, the whole frame); ``kitti``, the Eigen split as
+SC-Depth and monodepth2 score it (projected LiDAR depth as KITTI's PNGs at 256 per metre, 0 where
+there is none, 0.001-80 m, Garg's crop: rows 153:371, columns 44:1197 of 375x1242).
 
 Frames: a 7-Scenes sequence folder (``*.color.jpg`` or ``*.color.png`` beside ``*.depth.png``) or a
 folder with ``color/`` and ``depth/`` subfolders matched by file stem (depth ``.png`` scaled by
@@ -58,7 +60,9 @@ def crop_mask(shape: tuple[int, int], crop: tuple[float, float, float, float] | 
     if crop is None:
         return None
     h, w = shape
-    top, bottom, left, right = (int(round(f * n)) for f, n in zip(crop, (h, h, w, w)))
+    # whole pixels, truncated as the references cut Garg's crop (KITTI 375x1242: rows 153:371, columns
+    # 44:1197); the epsilon keeps NYU's exact fractions (45 / 480 * 480) from dropping below a pixel
+    top, bottom, left, right = (int(f * n + 1e-6) for f, n in zip(crop, (h, h, w, w)))
     mask = np.zeros(shape, bool)
     mask[top:bottom, left:right] = True
     return mask
