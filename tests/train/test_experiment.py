@@ -585,3 +585,26 @@ def test_an_input_without_a_kept_pair_is_refused_with_the_reasons(tmp_path):
     frames = _blank_sequence(tmp_path / "blank", (128, 96), frames=11)  # key frames 0, 5, 10: 3 pairs
     with pytest.raises(InputError, match=r"no pair of .* was kept \(3 candidates: 3 too_few_matches;"):
         run_comparison(tmp_path / "out", ExperimentSettings(threads=1), frames, frames)
+
+
+def test_the_protocol_scores_the_users_held_out_frames(tmp_path, monkeypatch):
+    """``--protocol`` reaches every evaluation of every run (the curves' and the final one), and is
+    refused for the rendered walk, whose depth is 7-Scenes' millimetres."""
+    import weakrect.train.experiment as experiment
+
+    seen = []
+    real = experiment.evaluate
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["protocol"])
+        return real(*args, **kwargs)
+
+    with pytest.raises(ConfigError, match="--protocol scores --eval frames"):
+        run_comparison(tmp_path / "r", replace(TINY, protocol="kitti"))
+    with pytest.raises(ConfigError, match="unknown protocol"):
+        run_comparison(tmp_path / "r", replace(TINY, protocol="scannet"))
+    monkeypatch.setattr(experiment, "evaluate", spy)
+    out = tmp_path / "out"
+    data = experiment.prepare_data(out, TINY)
+    run_one = experiment.run_one(out, "rectified", 0, data, replace(TINY, protocol="nyu"), None)
+    assert seen == ["nyu"] * 2 and run_one["curve"]["step"] == [2, 4]  # step 2, then step 4 (also the final)

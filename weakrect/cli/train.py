@@ -324,6 +324,13 @@ def _ints(value: str) -> tuple[int, ...]:
     help="Held-out frames with depth (7-Scenes layout or color/ + depth/) to score on.",
 )
 @click.option(
+    "--protocol",
+    type=click.Choice(list(PROTOCOLS)),
+    default="7scenes",
+    show_default=True,
+    help="How --eval's depth is read and scored (as weakrect eval --protocol); the rendered walk's is 7scenes.",
+)
+@click.option(
     "--walk",
     type=click.Choice(("handheld", "mirrored", "both")),
     default="handheld",

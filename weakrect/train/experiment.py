@@ -51,6 +51,7 @@ from ..preprocess import PreprocessConfig, preprocess
 from ..preprocess.filters import FilterConfig
 from .config import ARN_RECIPE, PAIR_RECIPE, resolve_train_config
 from .evaluate import METRICS, evaluate, motion_agreement
+from .protocols import PROTOCOLS
 from .trainer import MODEL, train
 
 ARMS = {  # name: (dataset, recipe)
@@ -98,6 +99,9 @@ class ExperimentSettings:
     walk: str = "handheld"
     scene: str = "room"
     heldout_frames: int = 30
+    # how the held-out frames' depth is read and scored (weakrect.train.protocols; the rendered
+    # walk's depth is in millimetres, as 7-Scenes')
+    protocol: str = "7scenes"
     threads: int | None = None
     num_workers: int = 1
     precision: str = "auto"
@@ -112,6 +116,8 @@ class ExperimentSettings:
             raise ConfigError(f"unknown walk {self.walk!r}; known: {', '.join(WALKS)}")
         if self.scene not in SCENES:
             raise ConfigError(f"unknown scene {self.scene!r}; known: {', '.join(SCENES)}")
+        if self.protocol not in PROTOCOLS:
+            raise ConfigError(f"unknown protocol {self.protocol!r}; known: {', '.join(PROTOCOLS)}")
         if not (self.rot_deg_per_frame >= 0 and self.trans_m_per_frame > 0):
             raise ConfigError("the rendered walk needs a rotation per frame >= 0 deg and a translation > 0 m")
         if self.every < 1 or self.k < 1:
@@ -329,18 +335,21 @@ def run_one(
 
     scored: dict[int, dict[str, Any]] = {}  # step -> scores of the weights saved at that step
 
+    def score(model: Any) -> dict[str, Any]:
+        return evaluate(model, data["eval"], protocol=s.protocol, stride=s.eval_stride, precision="fp32")
+
     def on_progress(event: str, **info: Any) -> None:
         if progress is not None:
             progress(event, **info)
         if event == "checkpoint" and not any(c["step"] == info["step"] for c in curve):
-            scored[info["step"]] = evaluate(info["model"], data["eval"], stride=s.eval_stride, precision="fp32")
+            scored[info["step"]] = score(info["model"])
             curve.append({"step": info["step"], "abs_rel": scored[info["step"]]["abs_rel"]})
             atomic.write_json(run / "curve.json", curve)
 
     t0 = time.perf_counter()
     result = train(cfg, progress=on_progress)
     # the final save was scored as a checkpoint, unless a resumed run had scored it before
-    scores = scored.get(result.step) or evaluate(run / MODEL, data["eval"], stride=s.eval_stride, precision="fp32")
+    scores = scored.get(result.step) or score(run / MODEL)
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     train_rows = [r for r in rows if r.get("split") == "train"]
     config = json.loads((run / "config.json").read_text())
@@ -509,6 +518,8 @@ def run_comparison(
     """
     s = settings or ExperimentSettings()
     s.validate()
+    if eval_frames is None and s.protocol != "7scenes":
+        raise ConfigError("--protocol scores --eval frames; the rendered held-out walk's depth is read as 7scenes'")
     width, height = training_size(frame_sizes(frames, s), s)
     s = replace(s, width=width, height=height)  # recorded so: a rerun compares the size it trained at
     out = Path(out)
@@ -518,7 +529,8 @@ def run_comparison(
 
     # runs made with the same settings are kept, whatever arms and seeds that experiment had
     def training_settings(values: dict[str, Any]) -> dict[str, Any]:
-        values = {"scene": "room", **values}  # recorded before there was a choice of scene
+        # recorded before there was a choice of scene or protocol
+        values = {"scene": "room", "protocol": "7scenes", **values}
         return {k: v for k, v in values.items() if k not in ("arms", "seeds")}
 
     same = training_settings(previous.get("settings", {})) == training_settings(json.loads(json.dumps(asdict(s))))
