@@ -286,6 +286,27 @@ def test_raw_without_gt_uses_matches(small_synthetic, tmp_path):
         assert got["rotation_deg"] == pytest.approx(ref["rotation_deg"], abs=0.3)
 
 
+def test_raw_video_without_gt_uses_matches(small_synthetic, tmp_path):
+    """A video (as ``preprocess`` reads it, intrinsics in ``<stem>.cam.txt``) is measured as its
+    frames are, pairs named by frame index; ``weakrect experiment --frames`` on a video needs it."""
+    src = small_synthetic["dir"]
+    frames = sorted(src.glob("frame-*.color.png"))
+    (tmp_path / "v").mkdir()
+    video = tmp_path / "v" / "walk.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 30, (320, 240))
+    for f in frames:
+        writer.write(cv2.imread(str(f)))
+    writer.release()
+    shutil.copy(src / "camera-intrinsics.txt", tmp_path / "v" / "walk.cam.txt")
+    s = stats.compute_stats(tmp_path / "v", every=1)
+    assert s["source"] == "matches" and s["input"] == "raw" and s["num_pairs"] == len(frames) - 1
+    assert [(p["frame0"], p["frame1"]) for p in s["pairs"][:2]] == [("000000", "000001"), ("000001", "000002")]
+    gt = stats.compute_stats(src, every=1)
+    for got, ref in zip(s["pairs"], gt["pairs"]):
+        assert got["rotation_deg"] == pytest.approx(ref["rotation_deg"], abs=0.3)
+    assert stats.compute_stats(tmp_path / "v", every=2)["num_pairs"] == (len(frames) + 1) // 2 - 1
+
+
 def test_gt_flow_definitions_pure_rotation_and_translation():
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     pts = np.array([[100.0, 50.0], [320, 240], [600, 400]])

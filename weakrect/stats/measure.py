@@ -57,9 +57,10 @@ from ..dataset.manifest import MANIFEST, load_manifest
 from ..dataset.reader import walk_pairs
 from ..errors import ConfigError, DatasetError, InputError
 from ..geometry import rotation_flow_split
+from ..io import video
 from ..io.frames import read_frame
 from ..io.groundtruth import GTSequence, detect_layout, find_gt_sequences, load_gt_sequence
-from ..io.sequences import discover_sequences, walk_folders
+from ..io.sequences import Sequence, discover_sequences, walk_folders
 from ..preprocess.matching import MatchingConfig, extract_features, match_pair
 from ..preprocess.pose import PoseConfig, estimate_pose
 from ..preprocess.rectify import undistort_points
@@ -350,23 +351,33 @@ def dataset_match_pairs(dataset: Path, seed: int, max_pairs: int = 0) -> Iterato
 def raw_match_pairs(
     root: Path, every: int, seed: int, max_pairs: int = 0, intrinsics: np.ndarray | None = None
 ) -> Iterator[PairStats]:
-    """Raw sequences without ground truth: adjacent key frames, matched."""
+    """Raw sequences without ground truth (frame folders or videos): adjacent key frames, matched."""
     mcfg, pcfg = MatchingConfig(), PoseConfig()
     k = 0
     for s in discover_sequences(root, intrinsics):
-        if s.kind != "frames":
-            raise InputError(f"{s.path}: `weakrect stats` reads frame folders, not videos (preprocess the video first)")
-        keys = s.frames[::every]
-        for f0, f1 in zip(keys[:-1], keys[1:]):
-            if max_pairs and k >= max_pairs:
-                return
-            im0, im1 = read_frame(s.path / f0), read_frame(s.path / f1)
-            k += 1
-            if im0 is None or im1 is None:
-                continue
-            ps = _match_one(im0, im1, s.K, s.name, f0, f1, seed + k, mcfg, pcfg)
-            if ps:
-                yield ps
+        previous = None
+        for name, image in _key_frames(s, every):
+            if previous is not None:
+                if max_pairs and k >= max_pairs:
+                    return
+                k += 1
+                if previous[1] is not None and image is not None:
+                    ps = _match_one(previous[1], image, s.K, s.name, previous[0], name, seed + k, mcfg, pcfg)
+                    if ps:
+                        yield ps
+            previous = (name, image)
+
+
+def _key_frames(s: Sequence, every: int) -> Iterator[tuple[str, np.ndarray | None]]:
+    """``(name, rgb)`` of every ``every``-th frame of a sequence, in order, one decoded at a time: a
+    folder's frames by name (None where unreadable), a video's streamed (named by index, as
+    ``preprocess`` names them)."""
+    if s.kind == "frames":
+        for name in s.frames[::every]:
+            yield name, read_frame(s.path / name)
+    else:
+        for index, frame in video.iter_video_frames(s.path, every):
+            yield video.video_frame_name(index), frame
 
 
 def compute_stats(
