@@ -583,6 +583,11 @@ def test_an_input_without_a_kept_pair_is_refused_with_the_reasons(tmp_path):
     from weakrect.errors import InputError
 
     frames = _blank_sequence(tmp_path / "blank", (128, 96), frames=11)  # key frames 0, 5, 10: 3 pairs
+    with pytest.raises(InputError, match="no colour frames with depth"):
+        run_comparison(tmp_path / "early", ExperimentSettings(threads=1), frames, frames)  # --eval without depth
+    assert not (tmp_path / "early" / "data").exists()  # refused before any dataset was made
+    for i in range(11):
+        (frames / f"frame-{i:06d}.depth.png").write_bytes((frames / f"frame-{i:06d}.color.png").read_bytes())
     with pytest.raises(InputError, match=r"no pair of .* was kept \(3 candidates: 3 too_few_matches;"):
         run_comparison(tmp_path / "out", ExperimentSettings(threads=1), frames, frames)
 

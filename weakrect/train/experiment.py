@@ -50,7 +50,7 @@ from ..io import atomic
 from ..preprocess import PreprocessConfig, preprocess
 from ..preprocess.filters import FilterConfig
 from .config import ARN_RECIPE, PAIR_RECIPE, resolve_train_config
-from .evaluate import METRICS, evaluate, motion_agreement
+from .evaluate import METRICS, evaluate, find_frames, motion_agreement
 from .protocols import PROTOCOLS
 from .trainer import MODEL, train
 
@@ -520,6 +520,8 @@ def run_comparison(
     s.validate()
     if eval_frames is None and s.protocol != "7scenes":
         raise ConfigError("--protocol scores --eval frames; the rendered held-out walk's depth is read as 7scenes'")
+    if eval_frames is not None:
+        find_frames(eval_frames)  # InputError now, not after the datasets and 50 steps of training
     width, height = training_size(frame_sizes(frames, s), s)
     s = replace(s, width=width, height=height)  # recorded so: a rerun compares the size it trained at
     out = Path(out)
