@@ -100,6 +100,39 @@ def clip(small_synthetic, tmp_path) -> Path:
     return _write_video(tmp_path / "clip.mp4", images)
 
 
+def _with_rotation_metadata(path: Path) -> Path:
+    """Mark an mp4's video track "rotate 90 to display" (a phone held upright): the track header's
+    display matrix, which FFmpeg reports as the stream's rotation."""
+    data = bytearray(path.read_bytes())
+    box = data.find(b"tkhd") - 4
+    assert data[box + 8] == 0  # version 0: the matrix is 40 bytes after the box's type
+    matrix = box + 48
+    assert struct.unpack(">9i", data[matrix : matrix + 36]) == (1 << 16, 0, 0, 0, 1 << 16, 0, 0, 0, 1 << 30)
+    data[matrix : matrix + 36] = struct.pack(">9i", 0, 1 << 16, 0, -(1 << 16), 0, 0, 0, 0, 1 << 30)
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_rotation_tagged_video_decodes_in_the_sensor_frame(clip, small_synthetic, tmp_path):
+    """As EXIF orientation: a video's rotation metadata is not applied (OpenCV applies it by
+    default), so its frames keep the size K was calibrated in, and its poses match the truth."""
+    _with_rotation_metadata(clip)
+    cap = cv2.VideoCapture(str(clip))
+    ok, turned = cap.read()
+    assert ok and cap.get(cv2.CAP_PROP_ORIENTATION_META) == 90 and turned.shape == (320, 240, 3)  # the tag is real
+    cap.release()
+    assert video.probe_video_size(clip) == (320, 240)
+    first = next(video.iter_video_frames(clip, 1))[1]
+    assert first.shape == (240, 320, 3)
+    manifest = preprocess(tmp_path, tmp_path / "ds", _fast())
+    assert manifest["sequences"][0]["image_size"] == [320, 240] and manifest["num_pairs"] >= 3
+    poses = small_synthetic["poses"]
+    for f0, f1, _, R in pairs_of(tmp_path / "ds"):
+        i, j = (10 * int(f) for f in (f0, f1))  # video frame n is the sequence's key frame 10 n
+        R_gt = (np.linalg.inv(poses[j]) @ poses[i])[:3, :3]
+        assert rotation_angle_deg(np.frombuffer(R).reshape(3, 3) @ R_gt.T) < 1.0
+
+
 def test_video_fingerprint_sees_size_mtime_and_content(tmp_path):
     a, b = tmp_path / "a.mp4", tmp_path / "b.mp4"
     data = bytes(np.random.default_rng(1).integers(0, 256, 3 * video.FINGERPRINT_CHUNK, dtype=np.uint8))

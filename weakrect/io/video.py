@@ -38,6 +38,9 @@ def _scan_video(path: Path, every: int) -> Iterator[tuple[int, np.ndarray | None
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise InputError(f"video {path}: cannot be opened or decoded")
+    # the stream as stored, as frames are decoded with their EXIF orientation ignored: OpenCV would
+    # turn a phone's portrait video by its rotation metadata, away from the sensor frame K belongs to
+    cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 0)
     index = 0
     try:
         while True:
