@@ -569,6 +569,10 @@ def test_the_pairs_size_follows_the_frames_aspect_unless_given(tmp_path):
         training_size(sizes, auto)  # the aspect of most sequences decides; the square one cannot fit it
 
     # the command refuses before anything is written
+    for i in range(3):  # depth, so that the frames pass as held-out frames too
+        (root / "wide" / f"frame-{i:06d}.depth.png").write_bytes(
+            (root / "wide" / f"frame-{i:06d}.color.png").read_bytes()
+        )
     runner = CliRunner()
     out = tmp_path / "out"
     args = ["experiment", str(out), "--frames", str(root / "wide"), "--eval", str(root / "wide")]

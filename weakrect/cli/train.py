@@ -275,7 +275,17 @@ def _ints(value: str) -> tuple[int, ...]:
     groups={
         **dict.fromkeys(("arms", "seeds"), "Arms"),
         **dict.fromkeys(
-            ("frames_root", "eval_frames", "walk", "scene", "rot_deg_per_frame", "trans_m_per_frame", "every", "k"),
+            (
+                "frames_root",
+                "eval_frames",
+                "protocol",
+                "walk",
+                "scene",
+                "rot_deg_per_frame",
+                "trans_m_per_frame",
+                "every",
+                "k",
+            ),
             "Data",
         ),
         **dict.fromkeys(
