@@ -286,6 +286,18 @@ def test_raw_without_gt_uses_matches(small_synthetic, tmp_path):
         assert got["rotation_deg"] == pytest.approx(ref["rotation_deg"], abs=0.3)
 
 
+def test_a_root_of_sequences_with_and_without_ground_truth_is_refused(small_synthetic, tmp_path):
+    """One run measures one source; it used to measure the ground-truth sequences and drop the rest
+    without a word."""
+    root = tmp_path / "root"
+    _copy_7scenes_frames(small_synthetic["dir"], root / "with", with_gt=True)
+    _copy_7scenes_frames(small_synthetic["dir"], root / "phone" / "walk", with_gt=False)
+    with pytest.raises(InputError, match=r"1 sequence\(s\) have ground truth and 1 do not \(phone/walk\)"):
+        stats.compute_stats(root, every=1)
+    assert stats.compute_stats(root / "phone", every=1)["source"] == "matches"
+    assert stats.compute_stats(root / "with", every=1)["source"] == "raw_gt"
+
+
 def test_raw_video_without_gt_uses_matches(small_synthetic, tmp_path):
     """A video (as ``preprocess`` reads it, intrinsics in ``<stem>.cam.txt``) is measured as its
     frames are, pairs named by frame index; ``weakrect experiment --frames`` on a video needs it."""

@@ -72,6 +72,26 @@ def test_two_workers_give_the_samples_of_zero_workers(dataset, method):
     _assert_same(serial[1:], _batches(ds, 2, method, start=4))
 
 
+def test_indexing_is_one_epoch_and_iteration_ends(dataset):
+    """A Dataset indexes its epoch only: Python's iteration over it (by index until IndexError) ends
+    after every pair once, negative indices count from the end, and the next epoch is set_epoch's or
+    the stream's (``at``), not an index past the end."""
+    ds = PairDataset(list_pairs([dataset["dataset"]]), augment=Augmentation(), seed=2, shuffle=True)
+    n = len(ds)
+    samples = list(ds)  # ended: an index past the end is an IndexError
+    assert len(samples) == n and sorted(s["index"] for s in samples) == list(range(n))
+    for bad in (n, -n - 1):
+        with pytest.raises(IndexError):
+            ds[bad]
+    assert torch.equal(ds[-1]["img0"], ds[n - 1]["img0"])  # augmented as its position, n - 1
+    assert torch.equal(ds.at(n - 1)["img0"], ds[n - 1]["img0"])
+    second = ds.at(n)  # the stream's next epoch
+    ds.set_epoch(1)
+    assert second["index"] == ds[0]["index"] and torch.equal(second["img0"], ds[0]["img0"])
+    with pytest.raises(IndexError):
+        ds.at(-1)
+
+
 def test_augmentation_changes_samples_deterministically(dataset):
     refs = list_pairs([dataset["dataset"]])
     plain = PairDataset(refs, augment=None)[5]

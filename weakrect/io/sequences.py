@@ -51,8 +51,9 @@ def sequence_name(path: Path, root: Path | None) -> str:
     return path.name if root is None or path == root else path.relative_to(root).as_posix()
 
 
-def _walk(root: Path) -> list[tuple[Path, str]]:
-    """(path, kind) of every sequence below root, frame folders and video files, sorted."""
+def walk_sequences(root: Path) -> list[tuple[Path, str]]:
+    """(path, kind) of every sequence below root, frame folders and video files, sorted (not
+    validated: :func:`discover_sequences` validates them)."""
     found: list[tuple[Path, str]] = []
     for here, filenames in walk_folders(root):
         if any(is_frame_file(here / f) for f in filenames):
@@ -79,7 +80,7 @@ def discover_sequences(
             raise InputError(f"input {root} is a file but not a video ({', '.join(sorted(VIDEO_EXTS))})")
         found, base = [(root, "video")], None
     else:
-        found = _walk(root)
+        found = walk_sequences(root)
         base = root
     if not found:
         raise InputError(f"no sequences in {root}: no frame images ({', '.join(sorted(FRAME_EXTS))}) or videos found")

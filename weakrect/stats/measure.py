@@ -60,7 +60,7 @@ from ..geometry import rotation_flow_split
 from ..io import video
 from ..io.frames import read_frame
 from ..io.groundtruth import GTSequence, detect_layout, find_gt_sequences, load_gt_sequence
-from ..io.sequences import Sequence, discover_sequences, walk_folders
+from ..io.sequences import Sequence, discover_sequences, sequence_name, walk_folders, walk_sequences
 from ..preprocess.matching import MatchingConfig, extract_features, match_pair
 from ..preprocess.pose import PoseConfig, estimate_pose
 from ..preprocess.rectify import undistort_points
@@ -380,6 +380,23 @@ def _key_frames(s: Sequence, every: int) -> Iterator[tuple[str, np.ndarray | Non
             yield video.video_frame_name(index), frame
 
 
+def _refuse_mixed_sources(root: Path, gts: list[GTSequence]) -> None:
+    """InputError when some sequences below ``root`` have ground truth and others do not: one run
+    measures one source (the ground truth's flows or the matches'), and would drop the others."""
+    with_gt = [g.path.resolve() for g in gts]
+    others = [
+        path
+        for path, _ in walk_sequences(root)
+        if not any(path.resolve() == g or g in path.resolve().parents for g in with_gt)
+    ]
+    if others:
+        listed = ", ".join(sequence_name(p, root) for p in others)
+        raise InputError(
+            f"{root}: {len(gts)} sequence(s) have ground truth and {len(others)} do not ({listed}); stats "
+            "measures one source at a time (the ground truth's flows or the matches'): run it on each group apart"
+        )
+
+
 def compute_stats(
     source_path: str | os.PathLike,
     gt_root: str | os.PathLike | None = None,
@@ -416,6 +433,7 @@ def compute_stats(
         input_kind = "raw"
         gts = find_gt_sequences(src, depth_scale, intrinsics) if src.is_dir() else []
         if gts:
+            _refuse_mixed_sources(src, gts)
             kind = "raw_gt"
             it = raw_gt_pairs(gts, every, num_samples, seed)
         else:

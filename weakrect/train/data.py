@@ -174,10 +174,11 @@ class PairDataset(Dataset):
     :class:`Augmentation` (flip, zoom-and-crop, colour jitter; the same for both images), or an
     Augmentation. Raises DatasetError when there are no pairs or a shard is unreadable.
 
-    Indexed by stream position (module docstring); ``len`` is the number of pairs, and positions
-    ``0 .. len - 1`` visit every pair once. By default position i is pair i (a DataLoader shuffles);
-    with ``shuffle`` position p is pair ``perm[p]`` of a permutation seeded by ``seed`` (the trainer's
-    way: samples fixed by (seed, position), whatever the workers).
+    ``len`` is the number of pairs; ``dataset[i]`` (``-len <= i < len``, IndexError outside, so a
+    ``for`` loop ends) is sample i of the current epoch, which visits every pair once. By default
+    index i is pair i (a DataLoader shuffles); with ``shuffle`` it is pair ``perm[i]`` of a
+    permutation seeded by ``seed``. :meth:`at` takes a stream position (module docstring) instead:
+    the trainer's way, samples fixed by (seed, position) whatever the workers.
     Augmentation is a pure function of (seed, position), so with a plain DataLoader call
     :meth:`set_epoch` before each epoch (as with ``DistributedSampler``; not seen by
     ``persistent_workers``) for new augmentations and a new permutation. HDF5 shards are opened
@@ -239,8 +240,20 @@ class PairDataset(Dataset):
             self._perm = (epoch, np.random.default_rng([self.seed, epoch]).permutation(len(self.refs)))
         return int(self._perm[1][i])
 
-    def __getitem__(self, position: int) -> dict[str, Any]:
-        position = int(position) + self.epoch * len(self.refs)
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        """Sample ``index`` (``-len .. len - 1``) of the epoch set by :meth:`set_epoch`; IndexError
+        outside, so that iterating over the dataset ends."""
+        n = len(self.refs)
+        index = int(index)
+        if not -n <= index < n:
+            raise IndexError(f"pair {index} of a dataset of {n} pairs")
+        return self.at(index % n + self.epoch * n)
+
+    def at(self, position: int) -> dict[str, Any]:
+        """The sample at stream ``position`` (>= 0; module docstring): pair ``item_at(position)``,
+        augmented as that position is."""
+        if position < 0:
+            raise IndexError(f"stream positions are >= 0, got {position}")
         item = self.item_at(position)
         sample = self.sample(self.read(item), position)
         sample["index"] = item
@@ -270,6 +283,16 @@ def _worker_init(_: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+class _Stream(Dataset):
+    """A dataset's stream positions as a Dataset (``PairDataset`` indexes one epoch only)."""
+
+    def __init__(self, dataset: PairDataset) -> None:
+        self.dataset = dataset
+
+    def __getitem__(self, position: int) -> dict[str, Any]:
+        return self.dataset.at(int(position))
+
+
 def make_loader(
     dataset: PairDataset,
     batch_size: int,
@@ -281,7 +304,7 @@ def make_loader(
 ) -> DataLoader:
     """Batches of stream positions ``start .. stop - 1`` in order (see the module docstring)."""
     return DataLoader(
-        dataset,
+        _Stream(dataset),
         batch_size=batch_size,
         sampler=range(start, stop),
         num_workers=num_workers,
