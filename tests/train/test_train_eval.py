@@ -3,6 +3,7 @@
 import cv2
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
 from weakrect.errors import InputError
 from weakrect.train.evaluate import (
@@ -156,3 +157,36 @@ def test_nyu_protocol_is_the_eigen_crop_at_5000_per_metre():
     pred[:40] = 7.0
     assert depth_metrics(pred, gt, mask=mask)["abs_rel"] == pytest.approx(0)
     assert depth_metrics(pred, gt)["abs_rel"] > 0.1
+
+
+def test_files_that_are_not_checkpoints_are_bad_input(tmp_path):
+    """Text, a truncated file and a whole pickled model (torch.save(model), as a Lightning checkpoint
+    holds objects) are InputErrors naming the file (exit 2), not an unpickler's traceback."""
+    import torch
+
+    from weakrect.cli import main
+    from weakrect.errors import InputError
+    from weakrect.train.resnet import load_torchvision_state
+    from weakrect.train.trainer import load_checkpoint
+
+    text = tmp_path / "notes.pt"
+    text.write_text("hello\n")
+    module = tmp_path / "module.pt"
+    torch.save(torch.nn.Linear(2, 2), module)
+    cut = tmp_path / "cut.pt"
+    torch.save({"conv1.weight": torch.zeros(3)}, cut)
+    cut.write_bytes(cut.read_bytes()[:40])
+    for path in (text, module, cut):
+        with pytest.raises(InputError, match=f"cannot read checkpoint {path}"):
+            load_checkpoint(path)
+        with pytest.raises(InputError, match=f"cannot read pretrained weights {path}"):
+            load_torchvision_state(path)
+    with pytest.raises(InputError, match="save the model's state_dict"):
+        load_checkpoint(module)
+    frames = tmp_path / "frames"
+    (frames / "color").mkdir(parents=True)
+    (frames / "depth").mkdir()
+    cv2.imwrite(str(frames / "color" / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    cv2.imwrite(str(frames / "depth" / "a.png"), np.full((8, 8), 1000, np.uint16))
+    result = CliRunner().invoke(main, ["eval", str(module), str(frames)])
+    assert result.exit_code == 2 and f"cannot read checkpoint {module}" in result.output

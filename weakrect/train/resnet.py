@@ -8,6 +8,7 @@ torchvision's ``resnet18`` so that an ImageNet state dict saved from torchvision
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import torch
 from torch import nn
@@ -81,12 +82,23 @@ class ResNet18Encoder(nn.Module):
         return [f0, f1, f2, f3, f4]
 
 
+def read_torch_file(path: str | os.PathLike, what: str) -> Any:
+    """``torch.load`` of tensors and plain containers only (``weights_only``: a file cannot run code);
+    InputError naming ``what`` when the file is missing or is something else: text, a truncated
+    file, or a whole pickled model (``torch.save(model)``), which only its own code can read."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises what its unpickler meets: UnpicklingError, KeyError, ...
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        hint = ""
+        if "weights_only" in str(exc) or "Weights only load failed" in str(exc):
+            hint = "; it pickles objects, not only tensors: save the model's state_dict() instead"
+        raise InputError(f"cannot read {what} {path} ({type(exc).__name__}: {first[:200]}){hint}") from exc
+
+
 def load_torchvision_state(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     """Read a torchvision ``resnet18`` state dict (a bare state dict, or one under "state_dict")."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, ValueError) as exc:
-        raise InputError(f"cannot read pretrained weights {path}: {exc}") from exc
+    state = read_torch_file(path, "pretrained weights")
     if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
         state = state["state_dict"]
     if not isinstance(state, dict) or "conv1.weight" not in state:

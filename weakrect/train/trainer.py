@@ -48,6 +48,7 @@ from .geometry import euler2mat, pose_vec2mat, rotation_warp, scale_intrinsics
 from .networks import POSE_SCALE, DispResNet, PoseResNet, RotationNet, init_from_imagenet
 from .precision import autocast, resolve_precision
 from .pretrained import encoder_weights
+from .resnet import read_torch_file
 
 CHECKPOINT_DIR = "checkpoints"
 LAST = "last.pt"
@@ -193,10 +194,7 @@ def training_losses(
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """A file written by ``train``: a training checkpoint (``model`` and ``optimizer``) or a run's
     weights (``weights``); raises InputError when it is neither."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, ValueError, EOFError) as exc:
-        raise InputError(f"cannot read checkpoint {path}: {exc}") from exc
+    ckpt = read_torch_file(path, "checkpoint")
     if not isinstance(ckpt, dict) or not {"step", "config"} <= set(ckpt) or not {"model", "weights"} & set(ckpt):
         raise InputError(f"{path} is not a weakrect training checkpoint or model")
     return ckpt
