@@ -210,8 +210,13 @@ def test_inspect_verifies_and_flags_damage(reference, tmp_path):
     victim.write_bytes(b"garbage")
     r = CliRunner().invoke(main, ["inspect", str(out)])
     assert r.exit_code == 1 and "unreadable" in r.output
-    r = CliRunner().invoke(main, ["inspect", str(tmp_path / "nothing")])
-    assert r.exit_code == 1 and "manifest" in r.output
+    # not a dataset at all: bad input (exit 2), as for train, eval --pairs and export
+    for command in (["inspect", str(tmp_path / "nothing")], ["export", str(tmp_path), str(tmp_path / "x")]):
+        r = CliRunner().invoke(main, command)
+        assert r.exit_code == 2 and "is not a weakrect dataset (no manifest.json)" in r.output, command
+    for bad in (["--pairs", "0"], ["--pairs", "-1"], ["--sheet", str(tmp_path)]):  # refused before any work
+        r = CliRunner().invoke(main, ["inspect", str(reference[0]), "--sheet", str(tmp_path / "s.png"), *bad])
+        assert r.exit_code == 2 and "Invalid value" in r.output, bad
 
 
 def test_a_manifests_config_fed_back_reuses_every_shard(small_synthetic, tmp_path):

@@ -424,6 +424,13 @@ def test_cli_errors(tmp_path, small_synthetic):
         ["stats", str(small_synthetic["dir"]), "--out", str(tmp_path / "o"), "--compare", str(tmp_path / "junk.json")],
     )
     assert r.exit_code == 2 and "--compare" in r.output
+    (tmp_path / "file.png").write_bytes(b"")
+    for bad in (["--max-flow", "-5"], ["--depth-scale", "0"], ["--every", "0"], ["--out", str(tmp_path / "file.png")]):
+        args = ["stats", str(small_synthetic["dir"]), "--out", str(tmp_path / "o"), *bad]
+        r = runner.invoke(main, args)
+        assert r.exit_code == 2 and "Invalid value" in r.output, bad
+    with pytest.raises(InputError, match="--depth-scale and --max-flow must be > 0"):
+        stats.compute_stats(small_synthetic["dir"], depth_scale=0.0)
 
 
 def test_dataset_gt_on_synthetic(small_synthetic, tmp_path):

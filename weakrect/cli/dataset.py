@@ -21,12 +21,30 @@ from .preprocess import print_summary
 _DIR = click.Path(exists=True, file_okay=False, dir_okay=True)
 
 
+def check_datasets(datasets: tuple[str, ...]) -> None:
+    """A folder without a manifest is not a dataset at all: bad input (exit 2), said before torch loads.
+    A dataset whose manifest is damaged is the library's DatasetError (exit 1)."""
+    for dataset in datasets:
+        if not (Path(dataset) / MANIFEST).is_file():
+            raise InputError(
+                f"{dataset} is not a weakrect dataset (no {MANIFEST}); "
+                f"make one with `weakrect preprocess INPUT {dataset}`"
+            )
+
+
 @main.command("inspect")
 @click.argument("dataset", type=click.Path(path_type=str))
-@click.option("--sheet", type=click.Path(path_type=str), help="Also draw a contact sheet of sample pairs to this PNG.")
-@click.option("--pairs", "num_pairs", default=8, show_default=True, help="Pairs on the contact sheet.")
+@click.option(
+    "--sheet",
+    type=click.Path(path_type=str, dir_okay=False),
+    help="Also draw a contact sheet of sample pairs to this PNG.",
+)
+@click.option(
+    "--pairs", "num_pairs", type=click.IntRange(min=1), default=8, show_default=True, help="Pairs on the contact sheet."
+)
 def inspect_command(dataset: str, sheet: str | None, num_pairs: int) -> None:
     """Print DATASET's summary and verify it: every shard opens, every pair is complete, counts match."""
+    check_datasets((dataset,))
     with ui.status(f"verifying {dataset}: reading every pair"):
         report = verify(dataset)
     print_summary(report["manifest"])
@@ -60,6 +78,7 @@ def inspect_command(dataset: str, sheet: str | None, num_pairs: int) -> None:
 @click.option("--jpeg-quality", type=click.IntRange(0, 100), default=95, show_default=True)
 def export_command(dataset: str, directory: str, format_: str, val_fraction: float, jpeg_quality: int) -> None:
     """Write DATASET to DIRECTORY in another trainer's layout (sc-depth: SC-SfMLearner's pair folders)."""
+    check_datasets((dataset,))
     t0 = time.monotonic()
     with ui.status(f"exporting {dataset} to {directory} ({format_})"):
         summary = export(dataset, directory, format_, val_fraction=val_fraction, jpeg_quality=jpeg_quality)

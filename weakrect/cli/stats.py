@@ -44,27 +44,39 @@ def table(stats: dict[str, Any], compare: dict[str, Any] | None = None) -> str:
 
 @main.command("stats", context_settings={"show_default": True})
 @click.argument("source", type=click.Path(path_type=str))
-@click.option("--out", required=True, type=click.Path(path_type=str), help="Folder for stats.json and stats.png.")
+@click.option(
+    "--out", required=True, type=click.Path(path_type=str, file_okay=False), help="Folder for stats.json and stats.png."
+)
 @click.option(
     "--gt-root",
     type=click.Path(path_type=str),
     default=None,
     help="Raw sequences with ground truth of a weakrect dataset SOURCE: measure the rectified ground truth.",
 )
-@click.option("--every", default=10, help="Raw sources: key frame every N frames; pairs are adjacent key frames.")
+@click.option(
+    "--every",
+    type=click.IntRange(min=1),
+    default=10,
+    help="Raw sources: key frame every N frames; pairs are adjacent key frames.",
+)
 @click.option(
     "--depth-scale",
-    type=float,
+    type=click.FloatRange(min=0, min_open=True),
     default=None,
     help="Depth PNG units per metre (default: 1000 for 7-Scenes, 5000 for TUM, 256 for KITTI).",
 )
-@click.option("--num-samples", default=2000, help="Random valid-depth pixels per pair (0 = all).")
-@click.option("--seed", default=0, help="Seed of the pixel sampling.")
-@click.option("--bins", default=30, help="Histogram bins.")
 @click.option(
-    "--max-flow", type=float, default=None, help="Histogram upper edge in source px (default: from the data)."
+    "--num-samples", type=click.IntRange(min=0), default=2000, help="Random valid-depth pixels per pair (0 = all)."
 )
-@click.option("--max-pairs", default=0, help="Measure at most N pairs (0 = all).")
+@click.option("--seed", default=0, help="Seed of the pixel sampling.")
+@click.option("--bins", type=click.IntRange(min=1), default=30, help="Histogram bins.")
+@click.option(
+    "--max-flow",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Histogram upper edge in source px (default: from the data).",
+)
+@click.option("--max-pairs", type=click.IntRange(min=0), default=0, help="Measure at most N pairs (0 = all).")
 @click.option(
     "--intrinsics", default=None, help="fx,fy,cx,cy or a 3x3 file for raw sequences (default: each sequence's file)."
 )

@@ -5,18 +5,16 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 from typing import Any
 
 import click
 
 from ..config import parse_overrides, to_toml
-from ..dataset.manifest import MANIFEST
-from ..errors import InputError
 from ..train.config import PRECISIONS, TrainConfig, recipe_for, recipes, resolve_train_config
 from ..train.protocols import PROTOCOLS
 from . import ui
 from .app import main
+from .dataset import check_datasets
 from .options import GroupedCommand, config_options, pop_config_layers
 
 _DIR = click.Path(exists=True, file_okay=False, dir_okay=True)
@@ -94,7 +92,7 @@ def train_command(
     if print_config:
         click.echo(to_toml(cfg.sections(), f"weakrect train settings (recipe {recipe})"), nl=False)
         return
-    _check_datasets(datasets)
+    check_datasets(datasets)
     from ..train.trainer import train
 
     ctx.meta["interrupt_hint"] = f"The checkpoint is in {out}/checkpoints/last.pt; --resume continues the run."
@@ -104,17 +102,6 @@ def train_command(
     finally:
         bar.close()
     print_train_summary(result)
-
-
-def _check_datasets(datasets: tuple[str, ...]) -> None:
-    """A folder without a manifest is not a dataset at all: bad input (exit 2), said before torch loads.
-    A dataset whose manifest is damaged is the library's DatasetError (exit 1)."""
-    for dataset in datasets:
-        if not (Path(dataset) / MANIFEST).is_file():
-            raise InputError(
-                f"{dataset} is not a weakrect dataset (no {MANIFEST}); "
-                f"make one with `weakrect preprocess INPUT {dataset}`"
-            )
 
 
 def print_train_summary(result: Any) -> None:
@@ -200,7 +187,7 @@ def eval_command(run_or_checkpoint: str, frames: str, out: str | None, **options
     from ..train.evaluate import METRICS, evaluate
 
     pairs = list(options.pop("pairs")) or None
-    _check_datasets(tuple(pairs or ()))
+    check_datasets(tuple(pairs or ()))
     result = evaluate(run_or_checkpoint, frames, out, pairs=pairs, **options)
     base = result["constant_depth"]
     ui.echo(

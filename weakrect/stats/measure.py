@@ -416,6 +416,8 @@ def compute_stats(
         raise InputError("--every must be >= 1")
     if num_samples < 0 or bins < 1 or max_pairs < 0:
         raise InputError("--num-samples and --max-pairs must be >= 0, --bins >= 1")
+    if (depth_scale is not None and not depth_scale > 0) or (max_flow is not None and not max_flow > 0):
+        raise InputError("--depth-scale and --max-flow must be > 0")
     if not src.exists():
         raise InputError(f"source {src} does not exist")
     is_dataset = (src / MANIFEST).is_file()
