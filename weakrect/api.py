@@ -218,7 +218,7 @@ def rectify_pair(
     import cv2
 
     from .config import to_dict
-    from .io.intrinsics import check_intrinsics
+    from .io.intrinsics import SCALE_K_HINT, check_intrinsics, principal_point_outside
     from .preprocess import matching, pair
     from .preprocess.config import PreprocessConfig
 
@@ -226,6 +226,9 @@ def rectify_pair(
     if im0.shape != im1.shape:
         raise InputError(f"image0 and image1 must be the same size, got {im0.shape} and {im1.shape}")
     K = check_intrinsics(K, "K")
+    problem = principal_point_outside(K, (im0.shape[1], im0.shape[0]))
+    if problem:
+        raise InputError(f"K is for another image size: {problem}; {SCALE_K_HINT}")
     dist = _distortion(distortion)
     values = to_dict(config or PreprocessConfig())
     for key, value in settings.items():

@@ -324,3 +324,25 @@ def test_the_lock_is_released_when_a_run_fails(small_synthetic, tmp_path):
     with pytest.raises(OutputBusyError, match=f"pid {os.getpid()}"):
         output.acquire_lock(out)  # a lock that is really held is not taken twice, not even by its own process
     held.release()
+
+
+def test_intrinsics_for_another_image_size_are_refused(small_synthetic, tmp_path, caplog):
+    """A K whose principal point lies outside the frames (a 1920x1080 calibration for 320x240 frames)
+    is refused before anything is written, naming each sequence; it stored pairs with the wrong
+    geometry before. --intrinsics replacing sequences' own files says so."""
+    import weakrect
+    from weakrect.errors import InputError
+
+    phone = "1500,1500,960,540"
+    runner = CliRunner()
+    with caplog.at_level("WARNING", logger="weakrect"):
+        r = runner.invoke(
+            main, ["preprocess", str(small_synthetic["dir"]), str(tmp_path / "ds"), "--intrinsics", phone]
+        )
+    assert r.exit_code == 2 and "principal point (960, 540) outside the 320x240 frames" in r.output, r.output
+    assert not (tmp_path / "ds").exists()
+    assert "--intrinsics replaces the intrinsics file of 1 sequence(s)" in caplog.text
+    image = frames.read_frame(sorted(small_synthetic["dir"].glob("*.color.png"))[0])
+    K = np.array([[1500.0, 0, 960], [0, 1500, 540], [0, 0, 1]])
+    with pytest.raises(InputError, match="K is for another image size"):
+        weakrect.rectify_pair(image, image, K)

@@ -43,6 +43,19 @@ def check_intrinsics(K: np.ndarray, origin: str) -> np.ndarray:
     return K
 
 
+def principal_point_outside(K: np.ndarray, size: tuple[int, int]) -> str | None:
+    """What is wrong with K for frames of ``size`` (width, height) when its principal point lies
+    outside them (a K for another image size: a phone's full-resolution calibration for downsized
+    frames, say, which would give every pair the wrong geometry); None when it lies inside."""
+    w, h = size
+    if 0 <= K[0, 2] < w and 0 <= K[1, 2] < h:
+        return None
+    return f"principal point ({K[0, 2]:g}, {K[1, 2]:g}) outside the {w}x{h} frames"
+
+
+SCALE_K_HINT = "scale K to the frames' size (fx, cx by the width ratio, fy, cy by the height ratio)"
+
+
 def parse_intrinsics_option(value: str) -> np.ndarray:
     """``fx,fy,cx,cy`` or a path to a 3x3 file (the ``--intrinsics`` option)."""
     parts = value.split(",")

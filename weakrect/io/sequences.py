@@ -8,6 +8,7 @@ root with ``/`` separators, or its own name when the input is itself one sequenc
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -19,6 +20,8 @@ from ..errors import InputError
 from .frames import FRAME_EXTS, NON_COLOUR_DIRS, frame_names, is_frame_file, natural_key
 from .intrinsics import find_intrinsics_file, load_intrinsics_file
 from .video import VIDEO_EXTS, is_video_file
+
+log = logging.getLogger("weakrect")
 
 
 @dataclass
@@ -84,10 +87,12 @@ def discover_sequences(
         base = root
     if not found:
         raise InputError(f"no sequences in {root}: no frame images ({', '.join(sorted(FRAME_EXTS))}) or videos found")
-    sequences, missing = [], []
+    sequences, missing, replaced = [], [], []
     for path, kind in found:
         if intrinsics is not None:
             K, origin = intrinsics, "--intrinsics"
+            if find_intrinsics_file(path, kind) is not None:
+                replaced.append(path)
         else:
             cam = find_intrinsics_file(path, kind)
             if cam is None:
@@ -106,6 +111,8 @@ def discover_sequences(
                 distortion=distortion,
             )
         )
+    if replaced:
+        log.warning("--intrinsics replaces the intrinsics file of %d sequence(s), e.g. %s", len(replaced), replaced[0])
     if missing:
         listed = "\n  ".join(str(p) for p in missing)
         raise InputError(

@@ -31,9 +31,10 @@ from .._version import __version__
 from ..config import fingerprint, to_dict
 from ..dataset import shards
 from ..dataset.manifest import write_manifest
-from ..errors import WeakrectError
+from ..errors import InputError, WeakrectError
 from ..io import video
 from ..io.frames import check_frame_size, image_size_from_header
+from ..io.intrinsics import SCALE_K_HINT, principal_point_outside
 from ..io.sequences import Sequence, discover_sequences
 from . import graph, output
 from .backends import run_tasks
@@ -104,7 +105,23 @@ def plan_sequences(seqs: list[Sequence], every: int) -> list[SequencePlan]:
             plans.append(SequencePlan(seq, names, paths, len(seq.frames), size))
         else:
             plans.append(SequencePlan(seq, [], [], 0, video.probe_video_size(seq.path)))
+    _check_principal_points(plans)
     return plans
+
+
+def _check_principal_points(plans: list[SequencePlan]) -> None:
+    """InputError naming every sequence whose K puts the principal point outside its frames."""
+    bad = []
+    for plan in plans:
+        problem = None if plan.image_size is None else principal_point_outside(plan.sequence.K, plan.image_size)
+        if problem:
+            bad.append(f"{plan.sequence.name}: {problem} (K from {plan.sequence.intrinsics_source})")
+    if bad:
+        raise InputError(
+            f"{len(bad)} sequence(s) have intrinsics for another image size:\n  "
+            + "\n  ".join(bad)
+            + f"\n{SCALE_K_HINT}"
+        )
 
 
 def _cache_video(plan: SequencePlan, every: int, out: Path, progress: Callable[..., None]) -> None:
