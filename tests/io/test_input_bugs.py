@@ -116,7 +116,11 @@ def _with_rotation_metadata(path: Path) -> Path:
 def test_rotation_tagged_video_decodes_in_the_sensor_frame(clip, small_synthetic, tmp_path):
     """As EXIF orientation: a video's rotation metadata is not applied (OpenCV applies it by
     default), so its frames keep the size K was calibrated in, and its poses match the truth."""
+    plain = video.video_fingerprint(clip)
+    assert "rotation_metadata" not in plain  # an untagged video's identity is what it was
     _with_rotation_metadata(clip)
+    # a tagged one's says so: a dataset made from its turned frames before is not reused
+    assert video.video_fingerprint(clip)["rotation_metadata"] == 90
     cap = cv2.VideoCapture(str(clip))
     ok, turned = cap.read()
     assert ok and cap.get(cv2.CAP_PROP_ORIENTATION_META) == 90 and turned.shape == (320, 240, 3)  # the tag is real

@@ -90,7 +90,22 @@ def video_fingerprint(path: Path, chunk: int = FINGERPRINT_CHUNK) -> dict[str, A
                 digest.update(f.read(chunk))
     except OSError as exc:
         raise InputError(f"video {path}: cannot be read: {exc}") from exc
-    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest.hexdigest()}
+    found = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest.hexdigest()}
+    rotation = _rotation_metadata(path)
+    if rotation:
+        # decoded as stored since this was recorded; a dataset made before from its turned frames
+        # (another fingerprint) is not reused
+        found["rotation_metadata"] = rotation
+    return found
+
+
+def _rotation_metadata(path: Path) -> int:
+    """The display rotation a video's metadata asks for, degrees (0 when none or unreadable)."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        return int(round(cap.get(cv2.CAP_PROP_ORIENTATION_META))) % 360 if cap.isOpened() else 0
+    finally:
+        cap.release()
 
 
 def read_key_frame_record(record: Path, video: Path, every: int) -> tuple[list[str], int] | None:
