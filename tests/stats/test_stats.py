@@ -153,6 +153,11 @@ def test_7scenes_dataset_without_gt_uses_matches(dataset_7s):
     assert s["rotation_deg_mean"] < 5.0
 
 
+def test_the_command_says_a_datasets_reestimated_rotation_is_only_an_estimate(dataset_7s, tmp_path):
+    out = CliRunner().invoke(main, ["stats", str(dataset_7s), "--out", str(tmp_path / "o"), "--max-pairs", "3"]).output
+    assert "rotation re-estimated from the stored images' own matches (median" in out and "--gt-root" in out
+
+
 # ---------------------------------------------------------------------------------------------
 # Pose formats, on the synthetic sequence (exact poses)
 

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import click
+import numpy as np
 
 from ..io.intrinsics import parse_intrinsics_option
 from ..stats import run_stats
@@ -137,4 +138,12 @@ def stats_command(
     cmp = result.pop("_compare")
     click.echo(table(result, cmp))
     click.echo("flows in source-frame pixels")
+    if result["input"] == "dataset" and result["source"] == "matches":
+        points = [p["num_points"] for p in result["pairs"] if p.get("num_points")]
+        click.echo(
+            "rotation re-estimated from the stored images' own matches (median "
+            f"{int(np.median(points)) if points else 0} inliers a pair): that estimate's error can exceed the "
+            "rotation rectification left, the more so the smaller the images; --gt-root RAW_ROOT measures "
+            "the ground truth left instead"
+        )
     click.echo(f"wrote {Path(out) / 'stats.json'} and {Path(out) / 'stats.png'}")
