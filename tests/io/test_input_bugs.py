@@ -18,7 +18,7 @@ from click.testing import CliRunner
 from conftest import FAST, FAST_ARGS, pairs_of
 
 from weakrect.cli import main
-from weakrect.errors import ConfigError, MatcherUnavailableError, OutputBusyError
+from weakrect.errors import ConfigError, InputError, MatcherUnavailableError, OutputBusyError
 from weakrect.geometry import rotation_angle_deg
 from weakrect.io import frames, video
 from weakrect.preprocess import PreprocessConfig, driver, matching, output, preprocess
@@ -350,3 +350,35 @@ def test_intrinsics_for_another_image_size_are_refused(small_synthetic, tmp_path
     K = np.array([[1500.0, 0, 960], [0, 1500, 540], [0, 0, 1]])
     with pytest.raises(InputError, match="K is for another image size"):
         weakrect.rectify_pair(image, image, K)
+
+
+def test_a_kitti_odometry_sequence_takes_its_cameras_k_from_calib_txt(small_synthetic, tmp_path):
+    """KITTI odometry ships frames in image_N/ and each camera's projection PN in calib.txt beside
+    them, no cam.txt: preprocess takes K from line PN (its left 3x3), as stats does."""
+    from weakrect.io.sequences import discover_sequences
+
+    seq = tmp_path / "sequences" / "00"
+    (seq / "image_2").mkdir(parents=True)
+    for i, png in enumerate(sorted(small_synthetic["dir"].glob("*.color.png"))):
+        shutil.copy(png, seq / "image_2" / f"{i:06d}.png")
+    K = small_synthetic["K"]
+    P = np.hstack([K, np.zeros((3, 1))])
+    lines = [
+        f"P{n}: " + " ".join(f"{v:.12e}" for v in (P + [[0, 0, 0, -386.0 * n], [0] * 4, [0] * 4]).ravel())
+        for n in range(4)
+    ]
+    (seq / "calib.txt").write_text("\n".join(lines) + "\n")
+    found = discover_sequences(tmp_path / "sequences")
+    assert [s.name for s in found] == ["00/image_2"]
+    np.testing.assert_allclose(found[0].K, K)
+    assert found[0].intrinsics_source.endswith("calib.txt (P2)")
+    manifest = preprocess(tmp_path / "sequences", tmp_path / "ds", _fast())
+    assert manifest["num_pairs"] >= 3
+    poses = small_synthetic["poses"]
+    for f0, f1, _, R in pairs_of(tmp_path / "ds"):
+        i, j = (10 * int(Path(f).stem) for f in (f0, f1))  # frame n is the sequence's key frame 10 n
+        R_gt = (np.linalg.inv(poses[j]) @ poses[i])[:3, :3]
+        assert rotation_angle_deg(np.frombuffer(R).reshape(3, 3) @ R_gt.T) < 1.0
+    (seq / "calib.txt").unlink()  # without it, the sequence has no intrinsics: named
+    with pytest.raises(InputError, match="KITTI odometry image_N/"):
+        discover_sequences(tmp_path / "sequences")

@@ -22,6 +22,17 @@ def find_intrinsics_file(seq_path: Path, kind: str) -> Path | None:
     return next((c for c in candidates if c.is_file()), None)
 
 
+def kitti_calib_for(seq_path: Path) -> tuple[Path, str] | None:
+    """A KITTI odometry camera folder's calibration: for frames in ``image_N/`` beside a
+    ``calib.txt``, that file and its projection line ``PN`` (whose left 3x3 is the camera's K);
+    None for any other folder."""
+    name = seq_path.name
+    calib = seq_path.parent / "calib.txt"
+    if len(name) == 7 and name.startswith("image_") and name[-1] in "0123" and calib.is_file():
+        return calib, f"P{name[-1]}"
+    return None
+
+
 def load_intrinsics_file(path: Path) -> np.ndarray:
     """A 3x3 K from a whitespace-separated text file; InputError naming the file otherwise."""
     try:

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import InputError
 from .frames import FRAME_EXTS, NON_COLOUR_DIRS, frame_names, is_frame_file, natural_key
-from .intrinsics import find_intrinsics_file, load_intrinsics_file
+from .intrinsics import find_intrinsics_file, kitti_calib_for, load_intrinsics_file, read_kitti_calib
 from .video import VIDEO_EXTS, is_video_file
 
 log = logging.getLogger("weakrect")
@@ -91,14 +91,18 @@ def discover_sequences(
     for path, kind in found:
         if intrinsics is not None:
             K, origin = intrinsics, "--intrinsics"
-            if find_intrinsics_file(path, kind) is not None:
+            if find_intrinsics_file(path, kind) is not None or (kind == "frames" and kitti_calib_for(path)):
                 replaced.append(path)
         else:
             cam = find_intrinsics_file(path, kind)
-            if cam is None:
+            kitti = kitti_calib_for(path) if cam is None and kind == "frames" else None
+            if kitti is not None:  # a KITTI odometry sequence's image_N/: line PN of its calib.txt
+                K, origin = read_kitti_calib(*kitti), f"{kitti[0]} ({kitti[1]})"
+            elif cam is None:
                 missing.append(path)
                 continue
-            K, origin = load_intrinsics_file(cam), str(cam)
+            else:
+                K, origin = load_intrinsics_file(cam), str(cam)
         frames = frame_names(path) if kind == "frames" else []
         sequences.append(
             Sequence(
@@ -118,6 +122,7 @@ def discover_sequences(
         raise InputError(
             f"{len(missing)} sequence(s) have no intrinsics:\n  {listed}\n"
             f"put a 3x3 K in cam.txt or camera-intrinsics.txt in each sequence folder "
-            f"(for a video: <video stem>.cam.txt beside it), or pass --intrinsics fx,fy,cx,cy or --intrinsics FILE"
+            f"(for a video: <video stem>.cam.txt beside it; a KITTI odometry image_N/ folder takes line PN of the "
+            f"calib.txt beside it), or pass --intrinsics fx,fy,cx,cy or --intrinsics FILE"
         )
     return sequences
