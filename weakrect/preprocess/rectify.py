@@ -220,6 +220,20 @@ class CropPlan:
     aspect_distortion: float
 
 
+def aspect_distortion(size: tuple[int, int], out_size: tuple[int, int]) -> float:
+    """How much resizing a (width, height) rectangle to ``out_size`` stretches it: ``max(sx, sy) /
+    min(sx, sy) - 1`` (what ``--max-aspect-distortion`` bounds)."""
+    sx, sy = out_size[0] / size[0], out_size[1] / size[1]
+    return max(sx, sy) / min(sx, sy) - 1.0
+
+
+def width_at_aspect(size: tuple[int, int], height: int, step: int) -> int:
+    """The width, a multiple of ``step`` (at least one step), that gives ``height`` the aspect of a
+    (width, height) ``size``."""
+    w, h = size
+    return max(step, int(round(height * w / h / step)) * step)
+
+
 def plan_crop(
     K: np.ndarray,
     distortion: np.ndarray | None,
@@ -237,12 +251,11 @@ def plan_crop(
         return CropPlan(None, None, 0.0, float("inf"))
     _, _, cw, ch = rect
     out_size = (config.width, config.height)
-    sx, sy = config.width / cw, config.height / ch
     return CropPlan(
         rect=rect,
         K_out=crop_resize_matrix(rect, out_size) @ K_canvas,
         crop_fraction=cw * ch / float(image_size[0] * image_size[1]),
-        aspect_distortion=max(sx, sy) / min(sx, sy) - 1.0,
+        aspect_distortion=aspect_distortion((cw, ch), out_size),
     )
 
 

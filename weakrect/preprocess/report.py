@@ -14,7 +14,7 @@ from .._version import __version__
 from ..config import to_dict
 from ..dataset import shards
 from ..io.frames import natural_key
-from . import filters
+from . import filters, rectify
 from .config import PreprocessConfig
 
 # A reason "dominates" a run when it rejects at least this share of the candidate pairs.
@@ -112,7 +112,7 @@ def hints(totals: dict[str, Any], config: PreprocessConfig, image_sizes: list[tu
     if reason == filters.ASPECT_DISTORTED and image_sizes:
         w, h = image_sizes[0]
         height = config.rectify.height
-        width = max(SIZE_STEP, int(round(height * w / h / SIZE_STEP)) * SIZE_STEP)
+        width = rectify.width_at_aspect((w, h), height, SIZE_STEP)
         return [
             f"{share} were rejected because their crop is stretched too far to fit the stored size "
             f"{config.rectify.width}x{height} (frames are {w}x{h}): store them at the frames' aspect, "

@@ -49,6 +49,7 @@ from ..errors import ConfigError, InputError
 from ..io import atomic
 from ..preprocess import PreprocessConfig, preprocess
 from ..preprocess.filters import FilterConfig
+from ..preprocess.rectify import aspect_distortion, width_at_aspect
 from .config import ARN_RECIPE, PAIR_RECIPE, resolve_train_config
 from .evaluate import METRICS, evaluate, find_frames, motion_agreement
 from .protocols import PROTOCOLS
@@ -148,12 +149,8 @@ def training_size(frame_sizes: dict[str, tuple[int, int]], s: ExperimentSettings
     def fitting(size: tuple[int, int]) -> tuple[int, int]:
         w, h = size
         if w >= h:
-            return max(32, int(round(SHORT_SIDE * w / h / 8)) * 8), SHORT_SIDE
-        return SHORT_SIDE, max(32, int(round(SHORT_SIDE * h / w / 8)) * 8)
-
-    def stretch(size: tuple[int, int], target: tuple[int, int]) -> float:
-        sx, sy = target[0] / size[0], target[1] / size[1]
-        return max(sx, sy) / min(sx, sy) - 1.0
+            return width_at_aspect(size, SHORT_SIDE, 8), SHORT_SIDE
+        return SHORT_SIDE, width_at_aspect((h, w), SHORT_SIDE, 8)
 
     if s.width is not None and s.height is not None:
         target = (s.width, s.height)
@@ -162,7 +159,7 @@ def training_size(frame_sizes: dict[str, tuple[int, int]], s: ExperimentSettings
         aspects = [round(w / h, 2) for w, h in frame_sizes.values()]
         common = max(sorted(set(aspects)), key=aspects.count)
         target = fitting(next(size for size, a in zip(frame_sizes.values(), aspects) if a == common))
-    bad = {name: size for name, size in frame_sizes.items() if stretch(size, target) > limit}
+    bad = {name: size for name, size in frame_sizes.items() if aspect_distortion(size, target) > limit}
     if bad:
         listed = ", ".join(
             f"{name} ({w}x{h}: try --width {fitting((w, h))[0]} --height {fitting((w, h))[1]})"
