@@ -123,6 +123,35 @@ def test_frames_in_a_color_and_depth_folder(tmp_path):
         find_frames(tmp_path / "color")
 
 
+def test_frames_beside_one_stacked_depth_npy(tmp_path):
+    """SC-SfMLearner's nyu_test: color/ beside depth.npy, (frames, H, W) metres in the frames' order."""
+    (tmp_path / "color").mkdir()
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / "color" / f"{i:04d}.png"), np.zeros((8, 8, 3), np.uint8))
+    stack = np.stack([np.full((8, 8), 1.0 + i, np.float32) for i in range(3)])
+    stack[1, 0, 0] = 0.0  # no reading
+    np.save(tmp_path / "depth.npy", stack)
+    frames = find_frames(tmp_path)
+    assert [f.name for f in frames] == ["0000", "0001", "0002"]
+    for i, frame in enumerate(frames):
+        depth = read_depth(frame.depth, 5000.0)  # metres: the PNG scale does not apply
+        assert depth.dtype == np.float64 and np.nanmedian(depth) == pytest.approx(1.0 + i)
+    assert (
+        np.isnan(read_depth(frames[1].depth, 1.0)[0, 0]) and np.isfinite(read_depth(frames[1].depth, 1.0)).sum() == 63
+    )
+    np.save(tmp_path / "depth.npy", stack[:2])  # one map short
+    with pytest.raises(InputError, match="holds 2 depth maps, but .* has 3 frames"):
+        find_frames(tmp_path)
+    np.save(tmp_path / "depth.npy", stack[0])  # not a stack
+    with pytest.raises(InputError, match="not a stack of depth maps"):
+        find_frames(tmp_path)
+    np.save(tmp_path / "depth.npy", stack)
+    for i in range(3):  # 2, 10, 1: natural order 1, 2, 10, plain order 1, 10, 2
+        (tmp_path / "color" / f"{i:04d}.png").rename(tmp_path / "color" / f"{(2, 10, 1)[i]}.png")
+    with pytest.raises(InputError, match="ambiguous"):
+        find_frames(tmp_path)
+
+
 def test_seven_scenes_frames(seven_scenes):
     frames = find_frames(seven_scenes)
     assert len(frames) == 150 and frames[0].color.name == "frame-000000.color.jpg"

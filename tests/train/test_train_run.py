@@ -3,8 +3,10 @@ same run, Ctrl-C saves, ARN and pretrained weights load, the commands work."""
 
 import json
 import os
+import shutil
 import signal
 
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
@@ -12,7 +14,7 @@ from click.testing import CliRunner
 from weakrect.cli import main
 from weakrect.cli.train import eval_command, train_command
 from weakrect.errors import ConfigError, InputError
-from weakrect.train.evaluate import METRICS, evaluate
+from weakrect.train.evaluate import METRICS, evaluate, find_frames, read_depth
 from weakrect.train.networks import PoseResNet, init_from_imagenet
 from weakrect.train.resnet import ResNet18Encoder, load_torchvision_state
 from weakrect.train.synthdata import synthetic_pair_dataset
@@ -82,6 +84,26 @@ def test_training_lowers_the_loss(synth, trained, tmp_path):
     assert scores["checkpoint"] == str(model) and load_checkpoint(model)["step"] == 36
     assert model.stat().st_size < 0.45 * state.stat().st_size
     assert evaluate(state, synth["frames"], stride=4)["abs_rel"] == pytest.approx(scores["abs_rel"], rel=1e-6)
+
+
+def test_eval_reads_sc_sfmlearners_nyu_test_layout_as_the_same_frames(synth, trained, tmp_path):
+    """color/ beside one depth.npy (frames x H x W, metres; SC-SfMLearner's nyu_test) scores as the
+    same frames with their own depth PNGs do."""
+    run, _ = trained
+    frames = find_frames(synth["frames"])
+    stacked = tmp_path / "nyu_test"
+    (stacked / "color").mkdir(parents=True)
+    depths = []
+    for i, frame in enumerate(frames):
+        shutil.copy(frame.color, stacked / "color" / f"{i:04d}{frame.color.suffix}")
+        depths.append(np.nan_to_num(read_depth(frame.depth, 1000.0), nan=0.0).astype(np.float32))
+    np.save(stacked / "depth.npy", np.stack(depths))
+    names = [f.color.name for f in find_frames(stacked)]
+    assert names[:2] == [f"0000{frames[0].color.suffix}", f"0001{frames[1].color.suffix}"]
+    ours, theirs = evaluate(run, synth["frames"], stride=4), evaluate(run, stacked, stride=4)
+    assert theirs["num_images"] == ours["num_images"] == 7
+    for key in METRICS:
+        assert theirs[key] == pytest.approx(ours[key], rel=1e-6), key
 
 
 def test_resume_continues_the_same_run(synth, trained, tmp_path):

@@ -318,7 +318,7 @@ def _ints(value: str) -> tuple[int, ...]:
     "eval_frames",
     type=_DIR,
     default=None,
-    help="Held-out frames with depth (7-Scenes layout or color/ + depth/) to score on.",
+    help="Held-out frames with depth (7-Scenes layout, color/ + depth/, or color/ + depth.npy) to score on.",
 )
 @click.option(
     "--protocol",

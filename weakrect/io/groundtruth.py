@@ -15,7 +15,7 @@ import numpy as np
 
 from ..errors import DatasetError, InputError
 from ..geometry import relative_pose
-from .depth import read_depth
+from .depth import StackedDepth, read_depth, stacked_depth_count
 from .frames import frame_names
 from .intrinsics import find_intrinsics_file, load_intrinsics_file, read_kitti_calib
 from .sequences import sequence_name, walk_folders
@@ -30,14 +30,31 @@ def frame_stem(name: str) -> str:
     return name.rsplit(".color", 1)[0] if ".color" in name else Path(name).stem
 
 
-def colour_depth_frames(folder: str | os.PathLike) -> list[tuple[str, Path]]:
+def colour_depth_frames(folder: str | os.PathLike) -> list[tuple[str, Path | StackedDepth]]:
     """``(colour frame, depth map)`` of every frame with depth: the 7-Scenes layout (``*.color.jpg``
-    beside ``*.depth.png``) or ``color/`` and ``depth/`` folders matched by stem (depth ``.png``, or
-    ``.npy`` in metres). Colour frames are named relative to ``folder``, in natural order."""
+    beside ``*.depth.png``), ``color/`` and ``depth/`` folders matched by stem (depth ``.png``, or
+    ``.npy`` in metres), or SC-SfMLearner's NYUv2 test, ``color/`` beside one ``depth.npy`` of
+    (frames, height, width) metres in the colour frames' sorted order. Colour frames are named
+    relative to ``folder``, in natural order.
+
+    InputError when a stacked ``depth.npy`` holds another number of maps than ``color/`` has frames,
+    or when the frames' names sort differently in natural and in plain order (which of the two the
+    stack follows cannot be told)."""
     folder = Path(folder)
     if (folder / "color").is_dir() and (folder / "depth").is_dir():
         depths = {p.stem: p for p in (folder / "depth").iterdir() if p.suffix.lower() in (".png", ".npy")}
         return [(f"color/{f}", depths[Path(f).stem]) for f in frame_names(folder / "color") if Path(f).stem in depths]
+    if (folder / "color").is_dir() and (folder / "depth.npy").is_file():
+        stack, names = folder / "depth.npy", frame_names(folder / "color")
+        count = stacked_depth_count(stack)
+        if count != len(names):
+            raise InputError(f"{stack} holds {count} depth maps, but {folder / 'color'} has {len(names)} frames")
+        if names != sorted(names):
+            raise InputError(
+                f"the frames of {folder / 'color'} sort differently by number and by name (e.g. {names[0]}), so "
+                f"which frame each map of {stack} belongs to is ambiguous; name them with zero-padded numbers"
+            )
+        return [(f"color/{f}", StackedDepth(stack, i)) for i, f in enumerate(names)]
     out = []
     for f in frame_names(folder):
         depth = folder / f"{frame_stem(f)}.depth.png"
@@ -143,7 +160,7 @@ class GTSequence:
     K: np.ndarray
     frames: list[str]
     poses: list[np.ndarray]  # camera-to-world, one per frame
-    depth_files: list[Path]
+    depth_files: list[Path | StackedDepth]
     depth_scale: float
     _index: dict[str, int] = field(default_factory=dict, repr=False)
 

@@ -15,7 +15,8 @@ there is none, 0.001-80 m, Garg's crop: rows 153:371, columns 44:1197 of 375x124
 
 Frames: a 7-Scenes sequence folder (``*.color.jpg`` or ``*.color.png`` beside ``*.depth.png``) or a
 folder with ``color/`` and ``depth/`` subfolders matched by file stem (depth ``.png`` scaled by
-``depth_scale``, or ``.npy`` in metres). Depth 0 and 7-Scenes' 65535 are
+``depth_scale``, or ``.npy`` in metres), or SC-SfMLearner's NYUv2 test, ``color/`` beside one
+``depth.npy`` stacking every frame's depth in metres. Depth 0 and 7-Scenes' 65535 are
 invalid (``weakrect.io.depth``).
 """
 
@@ -34,7 +35,7 @@ import torch.nn.functional as F
 
 from ..errors import InputError
 from ..io import atomic
-from ..io.depth import read_depth
+from ..io.depth import StackedDepth, read_depth
 from ..io.frames import read_frame_strict
 from ..io.groundtruth import colour_depth_frames, frame_stem
 from .data import normalize
@@ -132,7 +133,7 @@ def mean_metrics(per_image: Iterable[dict[str, float] | None]) -> dict[str, floa
 class Frame:
     name: str
     color: Path
-    depth: Path
+    depth: Path | StackedDepth
 
 
 def find_frames(folder: str | os.PathLike) -> list[Frame]:
@@ -143,7 +144,8 @@ def find_frames(folder: str | os.PathLike) -> list[Frame]:
     frames = [Frame(frame_stem(Path(f).name), folder / f, depth) for f, depth in colour_depth_frames(folder)]
     if not frames:
         raise InputError(
-            f"no colour frames with depth in {folder} (7-Scenes *.color.jpg + *.depth.png, or color/ + depth/)"
+            f"no colour frames with depth in {folder} (7-Scenes *.color.jpg + *.depth.png, color/ + depth/, "
+            f"or color/ + depth.npy)"
         )
     return frames
 
