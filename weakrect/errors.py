@@ -27,3 +27,8 @@ class MatcherUnavailableError(ConfigError):
 
 class OutputBusyError(InputError):
     """OUTPUT is locked by another weakrect run that is still working in it. Exit code 2."""
+
+
+class Terminated(KeyboardInterrupt):
+    """The process was asked to stop by SIGTERM (``kill``, ``timeout``, a cluster's time limit), handled
+    as Ctrl-C is (training saves its checkpoint first); the CLI exits 143."""

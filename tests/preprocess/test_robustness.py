@@ -106,6 +106,27 @@ def test_kill_9_mid_run_then_resume(small_synthetic, reference, tmp_path):
     assert pairs_of(out) == reference[1]
 
 
+def test_sigterm_stops_cleanly_then_resume(small_synthetic, reference, tmp_path):
+    """SIGTERM (kill, timeout, a cluster's limit) stops as Ctrl-C does: exit 143 and one message, not
+    the native stack dump of the failure handler pycolmap's import installs; no manifest; a rerun
+    completes the same dataset."""
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "weakrect.cli", "preprocess", str(small_synthetic["dir"]), str(out), *FAST_ARGS]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not list(out.glob("shards/*.h5")):
+        time.sleep(0.01)  # until the first unit is written: at work, pycolmap imported, workers started
+    assert proc.poll() is None, "the run ended before it could be stopped"
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 143, stderr
+    assert "terminated (SIGTERM)" in stderr and "*** Aborted" not in stderr and "stack trace" not in stderr
+    assert not (out / "manifest.json").exists()
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert pairs_of(out) == reference[1]
+
+
 def test_different_configuration_is_refused_unless_overwrite(small_synthetic, reference, tmp_path):
     out = tmp_path / "ds"
     shutil.copytree(reference[0], out)

@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 from weakrect.cli import main
 from weakrect.cli.train import eval_command, train_command
-from weakrect.errors import ConfigError, InputError
+from weakrect.errors import ConfigError, InputError, Terminated, WeakrectError
 from weakrect.train.evaluate import METRICS, evaluate, find_frames, read_depth
 from weakrect.train.networks import PoseResNet, init_from_imagenet
 from weakrect.train.resnet import ResNet18Encoder, load_torchvision_state
@@ -148,19 +148,49 @@ def test_resume_survives_a_rerun_of_preprocess_but_not_other_pairs(synth, tmp_pa
         train(_config(synth, run, steps=4, resume=True, datasets=[str(data)]))
 
 
-def test_ctrl_c_saves_a_checkpoint_before_exiting(synth, tmp_path):
+@pytest.mark.parametrize("signum, raised", [(signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, Terminated)])
+def test_ctrl_c_and_sigterm_save_a_checkpoint_before_exiting(synth, tmp_path, signum, raised):
+    """Ctrl-C, and SIGTERM (a cluster's time limit, ``timeout``), finish the step, save and raise."""
     run = tmp_path / "run"
-    before = signal.getsignal(signal.SIGINT)
+    before = signal.getsignal(signum)
 
     def interrupt(step, terms):
         if step == 2:
-            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signum)
 
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(raised) as info:
         train(_config(synth, run, steps=50), on_step=interrupt)
+    assert isinstance(info.value, Terminated) == (signum == signal.SIGTERM)
     assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 2
-    assert signal.getsignal(signal.SIGINT) is before
+    assert signal.getsignal(signum) is before
     assert train(_config(synth, run, steps=3, resume=True)).step == 3
+
+
+def test_a_run_stopped_before_its_first_checkpoint_starts_again(synth, tmp_path):
+    run = tmp_path / "run"
+    train(_config(synth, run, steps=2))
+    for resume in (False, True):
+        shutil.rmtree(run / "checkpoints")
+        (run / "model.pt").unlink()  # as a run killed before its first checkpoint leaves it
+        result = train(_config(synth, run, steps=2, resume=resume))
+        assert (result.start_step, result.step) == (0, 2)
+        assert [r["step"] for r in _metrics(run) if r["split"] == "train"] == [1, 2]  # not the old rows too
+    (run / "checkpoints" / "last.pt").unlink()  # weights without their training state: kept, refused
+    with pytest.raises(ConfigError, match="already holds a training run"):
+        train(_config(synth, run, steps=2))
+
+
+def test_a_checkpoint_that_cannot_be_written_is_a_clear_error(synth, tmp_path, monkeypatch):
+    """A full disk makes torch.save raise its own RuntimeError: it reaches the user as one message
+    naming the file and the free space, with exit code 1."""
+
+    def full(obj, f, *args, **kwargs):
+        raise RuntimeError("[enforce fail at inline_container.cc:778] . PytorchStreamWriter failed writing file data/3")
+
+    monkeypatch.setattr(torch, "save", full)
+    with pytest.raises(WeakrectError, match=r"cannot write .*last\.pt: .*PytorchStreamWriter.* MiB free") as info:
+        train(_config(synth, tmp_path / "run", steps=1))
+    assert info.value.exit_code == 1 and not list((tmp_path / "run").rglob("*.pt"))
 
 
 def test_arn_trains_with_its_rotation_losses(synth, tmp_path):

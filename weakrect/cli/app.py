@@ -1,16 +1,19 @@
 """The `weakrect` command group: the one place that turns weakrect's typed errors into one clear
-message and an exit code (0 success, 1 failure during work, 2 bad input or usage, 130 Ctrl-C)."""
+message and an exit code (0 success, 1 failure during work, 2 bad input or usage, 130 Ctrl-C, 143
+SIGTERM, which stops as Ctrl-C does)."""
 
 from __future__ import annotations
 
 import logging
+import signal
 import sys
+import threading
 from typing import Any
 
 import click
 
 from .._version import __version__
-from ..errors import WeakrectError
+from ..errors import Terminated, WeakrectError
 from .ui import StderrHandler
 
 
@@ -23,10 +26,19 @@ class WeakrectGroup(click.Group):
         except WeakrectError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(exc.exit_code)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:
             hint = ctx.meta.get("interrupt_hint")
-            click.echo("\ninterrupted." + (f" {hint}" if hint else ""), err=True)
-            sys.exit(130)
+            what = "terminated (SIGTERM)." if isinstance(exc, Terminated) else "interrupted."
+            click.echo(f"\n{what}" + (f" {hint}" if hint else ""), err=True)
+            sys.exit(143 if isinstance(exc, Terminated) else 130)
+        finally:
+            if threading.current_thread() is threading.main_thread():
+                # the work is over: a SIGTERM during the interpreter's shutdown just ends it
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise Terminated
 
 
 @click.group(cls=WeakrectGroup, context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
@@ -51,3 +63,6 @@ def main(verbose: bool) -> None:
         handlers=[StderrHandler()],  # sys.stderr as it is at each message: above a live progress bar
     )
     logging.getLogger("distributed").setLevel(logging.WARNING)
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM stops as Ctrl-C does (training saves first), never with a native stack dump
+        signal.signal(signal.SIGTERM, _terminate)

@@ -6,10 +6,20 @@ dict with ``cam2_from_cam1``, ``num_inliers``, ``inlier_mask``; ``refine_relativ
 
 from __future__ import annotations
 
+import signal
+import threading
 from dataclasses import dataclass
 
 import numpy as np
-import pycolmap
+
+# pycolmap's import installs glog's failure handler for SIGTERM, which prints a native stack dump and
+# kills the process; SIGTERM keeps the handler Python had (the CLI's: stop cleanly, as on Ctrl-C).
+_main_thread = threading.current_thread() is threading.main_thread()
+_sigterm = signal.getsignal(signal.SIGTERM) if _main_thread else None
+import pycolmap  # noqa: E402
+
+if _sigterm is not None:
+    signal.signal(signal.SIGTERM, _sigterm)
 
 
 @dataclass

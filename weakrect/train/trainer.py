@@ -11,7 +11,8 @@ A plain PyTorch loop. One run lives in one folder::
                                     both rewritten atomically at every checkpoint
     RUN/checkpoints/step_XXXXXXX.pt with keep_checkpoints, a copy at every checkpoint
 
-Ctrl-C finishes the step under way, writes ``last.pt`` and then raises KeyboardInterrupt; a second
+Ctrl-C (or SIGTERM) finishes the step under way, writes ``last.pt`` and then raises KeyboardInterrupt
+(``weakrect.errors.Terminated`` for SIGTERM); a second
 Ctrl-C stops at once. ``resume`` continues from ``last.pt`` with the step count going on, on the
 same datasets: the same pairs by their manifests (preprocess's fingerprint of its configuration and
 inputs, the shards and the pair count), so a dataset remade by a rerun of ``preprocess`` that reused
@@ -21,8 +22,10 @@ every shard still resumes.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
+import shutil
 import signal
 import time
 from collections.abc import Callable
@@ -39,7 +42,7 @@ from ..config import fingerprint, to_dict
 from ..dataset.manifest import load_manifest
 from ..dataset.reader import list_pairs
 from ..dataset.split import split_pairs
-from ..errors import ConfigError, InputError, WeakrectError
+from ..errors import ConfigError, InputError, Terminated, WeakrectError
 from ..io import atomic
 from . import losses
 from .config import DEFAULT_EPOCHS, ModelConfig, TrainConfig, build_config, sectioned
@@ -49,6 +52,8 @@ from .networks import POSE_SCALE, DispResNet, PoseResNet, RotationNet, init_from
 from .precision import autocast, resolve_precision
 from .pretrained import encoder_weights
 from .resnet import read_torch_file
+
+log = logging.getLogger("weakrect")
 
 CHECKPOINT_DIR = "checkpoints"
 LAST = "last.pt"
@@ -253,8 +258,18 @@ def _check_resumable(ckpt: dict[str, Any], cfg: TrainConfig, datasets: list[dict
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
-    with atomic.atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    """``torch.save`` to ``path`` atomically; WeakrectError naming the file (and the free space) when it
+    cannot be written, as on a full disk, where torch raises a RuntimeError of its own."""
+    try:
+        with atomic.atomic_path(path) as tmp:
+            torch.save(obj, tmp)
+    except (OSError, RuntimeError) as exc:
+        try:
+            free = f"; {shutil.disk_usage(path.parent).free / 2**20:.0f} MiB free on its disk"
+        except OSError:
+            free = ""
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc).splitlines()[0]
+        raise WeakrectError(f"cannot write {path}: {reason}{free}") from exc
 
 
 @torch.no_grad()
@@ -284,30 +299,35 @@ def _write_validation(
 
 
 class _StopFlag:
-    """SIGINT handler: the first Ctrl-C asks the loop to stop after the current step, a second one
-    interrupts at once."""
+    """SIGINT and SIGTERM handler: the first Ctrl-C (or SIGTERM, as a cluster's time limit sends)
+    asks the loop to stop after the current step, a second one interrupts at once."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self) -> None:
         self.requested = False
-        self._previous: Any = None
-        self._installed = False
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> _StopFlag:
         import threading
 
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-            self._installed = True
+            self._previous = {signum: signal.signal(signum, self._handle) for signum in self.SIGNALS}
         return self
+
+    def interruption(self) -> KeyboardInterrupt:
+        """What the stop raises: Terminated for SIGTERM, KeyboardInterrupt for Ctrl-C."""
+        return Terminated() if self.signum == signal.SIGTERM else KeyboardInterrupt()
 
     def _handle(self, signum: int, frame: Any) -> None:
         if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
+            raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
+        self.requested, self.signum = True, signum
 
     def __exit__(self, *exc: Any) -> None:
-        if self._installed:
-            signal.signal(signal.SIGINT, self._previous)
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
 
 
 def train(
@@ -352,12 +372,18 @@ def _train(
 
     datasets = _dataset_fingerprints(cfg.datasets)
     ckpt = None
-    if cfg.resume:
+    if not last.exists() and not (run / MODEL).exists() and (run / "config.json").exists():
+        # a run stopped before its first checkpoint (killed, out of memory): nothing to resume, and
+        # nothing of it to keep, so it starts again
+        log.warning("%s holds no checkpoint (its run stopped before the first one): starting it again", run)
+        (run / "config.json").unlink()
+        (run / "metrics.jsonl").unlink(missing_ok=True)
+    elif cfg.resume:
         if not last.is_file():
             raise ConfigError(f"--resume: {last} does not exist")
         ckpt = load_checkpoint(last)
         _check_resumable(ckpt, cfg, datasets)
-    elif last.exists() or (run / "config.json").exists():
+    elif last.exists() or (run / MODEL).exists() or (run / "config.json").exists():
         raise ConfigError(f"{run} already holds a training run; pass --resume to continue it or choose another --out")
 
     train_refs, val_refs = split_pairs(list_pairs(cfg.datasets), cfg.data.val_fraction)
@@ -420,9 +446,9 @@ def _train(
             "weakrect_version": __version__,
         }
         weights = {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
-        _atomic_torch_save({"weights": weights, **about}, run / MODEL)
         state = {"model": weights, "optimizer": optimizer.state_dict(), RNG_KEY: generator.get_state(), **about}
-        _atomic_torch_save(state, last)
+        _atomic_torch_save(state, last)  # first, so that a model.pt always has a last.pt to resume from
+        _atomic_torch_save({"weights": weights, **about}, run / MODEL)
         if cfg.runtime.keep_checkpoints:
             _atomic_torch_save(state, ckpt_dir / f"step_{step:07d}.pt")
         progress("checkpoint", step=step, model=run / MODEL)
@@ -487,7 +513,7 @@ def _train(
         finally:
             progress("end", step=step)
     if stop.requested:
-        raise KeyboardInterrupt
+        raise stop.interruption()
     seconds = time.perf_counter() - t0
     return TrainResult(
         run=run,
