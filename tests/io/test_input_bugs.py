@@ -166,6 +166,26 @@ def test_another_video_at_the_same_path_is_not_taken_for_the_old_one(clip, small
     assert pairs_of(out) == pairs_of(fresh) != first  # the new video's pairs, none of the old one's
 
 
+def test_frames_replaced_under_the_same_names_are_not_taken_for_the_old_ones(small_synthetic, tmp_path):
+    """Frames re-extracted into the same folder under the same names (other content, here the
+    sequence reversed) make another dataset: refused without --overwrite, as a replaced video is."""
+    seq = tmp_path / "seq"
+    shutil.copytree(small_synthetic["dir"], seq)
+    out = tmp_path / "ds"
+    preprocess(seq, out, _fast())
+    first = pairs_of(out)
+    preprocess(seq, out, _fast())  # untouched frames: every shard reused
+    assert pairs_of(out) == first
+    names = sorted(p.name for p in seq.glob("*.color.png"))
+    data = [(seq / n).read_bytes() for n in names]
+    for name, content in zip(names, data[::-1]):
+        (seq / name).write_bytes(content)
+    with pytest.raises(ConfigError, match="--overwrite"):
+        preprocess(seq, out, _fast())
+    preprocess(seq, out, _fast(), overwrite=True)
+    assert pairs_of(out) != first
+
+
 def test_key_frame_cache_counts_every_frame_and_records_it(small_synthetic, tmp_path):
     src = [cv2.imread(str(p)) for p in sorted(small_synthetic["dir"].glob("*.color.png"))]
     clip = _write_video(tmp_path / "long.mp4", [src[i % len(src)] for i in range(13)])
@@ -382,3 +402,14 @@ def test_a_kitti_odometry_sequence_takes_its_cameras_k_from_calib_txt(small_synt
     (seq / "calib.txt").unlink()  # without it, the sequence has no intrinsics: named
     with pytest.raises(InputError, match="KITTI odometry image_N/"):
         discover_sequences(tmp_path / "sequences")
+
+
+def test_time_stamped_frames_written_to_varying_precision_stay_in_time_order(tmp_path):
+    """Names from str(float) time stamps (1305031102.1 beside 1305031102.0333333) sort by their value;
+    numbered names still sort as numbers (frame2 before frame10)."""
+    stamps = [1305031102 + i / 30 for i in range(40)]
+    for t in stamps:
+        cv2.imwrite(str(tmp_path / f"{t}.png"), np.zeros((4, 4, 3), np.uint8))
+    assert frames.frame_names(tmp_path) == [f"{t}.png" for t in stamps]
+    names = ["frame10.png", "frame2.png", "frame-000010.color.jpg", "frame-000009.color.jpg"]
+    assert sorted(names, key=frames.natural_key) == [names[1], names[0], names[3], names[2]]

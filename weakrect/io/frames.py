@@ -11,6 +11,7 @@ import os
 import re
 import struct
 import zlib
+from decimal import Decimal
 from pathlib import Path
 
 import cv2
@@ -31,9 +32,15 @@ NON_COLOUR_DIRS = re.compile(
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
+_NUMBER = re.compile(r"(\d+(?:\.\d+)?)")
+
+
 def natural_key(name: str) -> list:
-    """Sort key that orders ``frame2`` before ``frame10``."""
-    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
+    """Sort key that orders ``frame2`` before ``frame10``, and names that hold decimal numbers by their
+    value: time stamps written to varying precision (``1305031102.1`` after ``1305031102.0333333``, as
+    Python's ``str(float)`` and many exporters write them) stay in time order."""
+    parts = _NUMBER.split(name)
+    return [Decimal(part) if i % 2 else part.lower() for i, part in enumerate(parts)]
 
 
 def is_frame_file(path: Path) -> bool:

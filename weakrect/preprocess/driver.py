@@ -16,6 +16,7 @@ The run, stage by stage:
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import time
@@ -149,9 +150,23 @@ def _cache_video(plan: SequencePlan, every: int, out: Path, progress: Callable[.
     plan.num_frames = count
 
 
+def _frames_fingerprint(sequence: Sequence) -> str:
+    """A frame folder's frames as they are on disk: a hash of each one's name, size and modification
+    time, so frames re-extracted under the same names are not taken for the old ones."""
+    digest = hashlib.sha1()
+    for name in sequence.frames:
+        try:
+            st = (sequence.path / name).stat()
+        except OSError as exc:
+            raise InputError(f"cannot read frame {sequence.path / name}: {exc}") from exc
+        digest.update(f"{name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return digest.hexdigest()[:16]
+
+
 def _identity(plans: list[SequencePlan], config: PreprocessConfig) -> dict[str, Any]:
     """What decides a dataset's content: the configuration, the input sequences and the format. A
-    video is known by its content too (size, modification time, hash of its ends), not its path alone."""
+    video is known by its content too (size, modification time, hash of its ends), not its path alone,
+    and a frame folder by its frames' sizes and modification times."""
     return {
         "format_version": shards.VERSION,
         "weakrect_version": __version__,
@@ -165,6 +180,7 @@ def _identity(plans: list[SequencePlan], config: PreprocessConfig) -> dict[str, 
                 "K": p.sequence.K.tolist(),
                 "distortion": None if p.sequence.distortion is None else np.asarray(p.sequence.distortion).tolist(),
                 **({"video": video.video_fingerprint(p.sequence.path)} if p.sequence.kind == "video" else {}),
+                **({"frame_files": _frames_fingerprint(p.sequence)} if p.sequence.kind == "frames" else {}),
             }
             for p in plans
         ],
