@@ -413,3 +413,22 @@ def test_time_stamped_frames_written_to_varying_precision_stay_in_time_order(tmp
     assert frames.frame_names(tmp_path) == [f"{t}.png" for t in stamps]
     names = ["frame10.png", "frame2.png", "frame-000010.color.jpg", "frame-000009.color.jpg"]
     assert sorted(names, key=frames.natural_key) == [names[1], names[0], names[3], names[2]]
+
+
+def test_scannets_4x4_intrinsics_give_their_3x3(tmp_path):
+    from weakrect.io.intrinsics import load_intrinsics_file
+
+    scannet = tmp_path / "intrinsic_color.txt"  # as ScanNet ships it
+    scannet.write_text(
+        "1169.621094 0.000000 646.295044 0.000000\n0.000000 1167.105103 489.927032 0.000000\n"
+        "0.000000 0.000000 1.000000 0.000000\n0.000000 0.000000 0.000000 1.000000\n"
+    )
+    K = load_intrinsics_file(scannet)
+    assert np.allclose(K, [[1169.621094, 0, 646.295044], [0, 1167.105103, 489.927032], [0, 0, 1]])
+    pose = tmp_path / "pose.txt"  # a 4x4 that is not intrinsics (a camera pose)
+    pose.write_text("1 0 0 0.5\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
+    with pytest.raises(InputError, match="last row and column"):
+        load_intrinsics_file(pose)
+    (tmp_path / "ten.txt").write_text(" ".join(["1"] * 10))
+    with pytest.raises(InputError, match="found 10"):
+        load_intrinsics_file(tmp_path / "ten.txt")

@@ -2,14 +2,18 @@
 the train/val split."""
 
 import multiprocessing
+import shutil
 
 import numpy as np
 import pytest
 import torch
+from click.testing import CliRunner
 
+from weakrect import open_dataset
+from weakrect.cli import main
 from weakrect.dataset.reader import list_pairs
 from weakrect.dataset.split import split_pairs, validation_sequences
-from weakrect.errors import DatasetError
+from weakrect.errors import InputError
 from weakrect.train.data import Augmentation, PairDataset, make_loader, normalize
 from weakrect.train.synthdata import synthetic_pair_dataset
 
@@ -50,6 +54,9 @@ def test_samples_hold_the_pair_and_its_K(dataset):
     assert half["img0"].shape == (3, 24, 32)
     assert float(half["K"][0, 0]) == pytest.approx(dataset["K"][0, 0] / 2, rel=1e-5)
     assert float(half["K"][0, 2]) == pytest.approx((dataset["K"][0, 2] + 0.5) / 2 - 0.5, rel=1e-5)
+    for size in ((0, 0), (32, -1), (32,)):
+        with pytest.raises(InputError, match="width, height"):
+            PairDataset(refs, size=size)
 
 
 def test_positions_cover_each_epoch_once_and_reshuffle(dataset):
@@ -116,6 +123,23 @@ def test_split_is_by_sequence_name_and_stable():
     assert len(held) == 6 and {r.sequence for r in held} == val and not {r.sequence for r in train} & val
 
 
-def test_an_empty_pair_list_is_a_dataset_error():
-    with pytest.raises(DatasetError):
+def test_a_dataset_without_pairs_is_bad_input_for_every_command(small_synthetic, tmp_path):
+    """A preprocess run that kept no pair (here one key frame: nothing to pair) writes a valid, empty
+    dataset; train, eval --pairs, export and inspect --sheet refuse it as bad input (exit 2)."""
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    for name in ("frame-000000.color.png", "camera-intrinsics.txt"):
+        shutil.copy(small_synthetic["dir"] / name, seq / name)
+    runner = CliRunner()
+    result = runner.invoke(main, ["preprocess", str(seq), str(tmp_path / "ds"), "--jobs", "1"])
+    assert result.exit_code == 0, result.output
+    assert len(open_dataset(tmp_path / "ds")) == 0
+    with pytest.raises(InputError, match="no pairs"):
         PairDataset([])
+    for args in (
+        ["train", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--steps", "1"],
+        ["export", str(tmp_path / "ds"), str(tmp_path / "export")],
+        ["inspect", str(tmp_path / "ds"), "--sheet", str(tmp_path / "sheet.png")],
+    ):
+        result = runner.invoke(main, args)
+        assert result.exit_code == 2 and "no pairs" in result.output, (args, result.output)

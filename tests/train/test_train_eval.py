@@ -152,6 +152,18 @@ def test_frames_beside_one_stacked_depth_npy(tmp_path):
         find_frames(tmp_path)
 
 
+def test_depth_pngs_must_be_16_bit_and_one_channel(tmp_path):
+    """An 8-bit or colour PNG is a visualisation, not depth: refused, never scored as metres."""
+    cv2.imwrite(str(tmp_path / "u8.png"), np.full((8, 8), 200, np.uint8))
+    cv2.imwrite(str(tmp_path / "rgb.png"), np.dstack([np.full((8, 8), v, np.uint16) for v in (1000, 2000, 3000)]))
+    cv2.imwrite(str(tmp_path / "grey3.png"), np.dstack([np.full((8, 8), 1500, np.uint16)] * 3))
+    with pytest.raises(InputError, match="uint8"):
+        read_depth(tmp_path / "u8.png", 1000.0)
+    with pytest.raises(InputError, match="different channels"):
+        read_depth(tmp_path / "rgb.png", 1000.0)
+    assert read_depth(tmp_path / "grey3.png", 1000.0) == pytest.approx(np.full((8, 8), 1.5))
+
+
 def test_seven_scenes_frames(seven_scenes):
     frames = find_frames(seven_scenes)
     assert len(frames) == 150 and frames[0].color.name == "frame-000000.color.jpg"

@@ -6,6 +6,7 @@ import os
 import shutil
 import signal
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -104,6 +105,35 @@ def test_eval_reads_sc_sfmlearners_nyu_test_layout_as_the_same_frames(synth, tra
     assert theirs["num_images"] == ours["num_images"] == 7
     for key in METRICS:
         assert theirs[key] == pytest.approx(ours[key], rel=1e-6), key
+
+
+def test_eval_scores_sparse_depth_at_its_own_size(synth, trained, tmp_path):
+    """Depth maps larger than the frames (sparse LiDAR-like points on every other row and column of a
+    2x map) are scored at their own size, the prediction resized to them, not shrunk to the frames'
+    size, which would keep none of the points."""
+    run, _ = trained
+    frames = find_frames(synth["frames"])[::4]
+    sparse = tmp_path / "sparse"
+    (sparse / "color").mkdir(parents=True)
+    (sparse / "depth").mkdir()
+    for frame in frames:
+        shutil.copy(frame.color, sparse / "color" / f"{frame.name}.png")
+        depth = cv2.resize(read_depth(frame.depth, 1000.0), None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+        points = np.zeros(depth.shape, np.uint16)
+        points[1::2, 1::2] = np.nan_to_num(depth[1::2, 1::2] * 256).astype(np.uint16)
+        cv2.imwrite(str(sparse / "depth" / f"{frame.name}.png"), points)
+    dense = evaluate(run, synth["frames"], stride=4)
+    scored = evaluate(run, sparse, depth_scale=256.0)
+    assert scored["num_images"] == dense["num_images"] == len(frames)
+    assert scored["abs_rel"] == pytest.approx(dense["abs_rel"], rel=0.1)
+
+
+def test_datasets_stored_at_different_sizes_need_a_training_size(synth, tmp_path):
+    other = synthetic_pair_dataset(tmp_path / "other", num_frames=20, width=80, height=60, gap=4)
+    both = [str(synth["dataset"]), str(other["dataset"])]
+    with pytest.raises(InputError, match=rf"different sizes \({W}x{H}: .*; 80x60: "):
+        train(_config(synth, tmp_path / "run", steps=1, datasets=both, width=None, height=None))
+    assert train(_config(synth, tmp_path / "run", steps=1, datasets=both)).step == 1  # at W x H, as asked
 
 
 def test_resume_continues_the_same_run(synth, trained, tmp_path):

@@ -82,6 +82,7 @@ def config_options(
     def decorate(command: Callable[..., Any]) -> Callable[..., Any]:
         params: list[click.Parameter] = []
         seen: dict[str, str] = {}
+        example = None  # --set's example: the first number setting of these sections, at its default
         for section, cls in section_fields(root_cls).items():
             defaults = cls()
             types = field_types(cls)
@@ -93,6 +94,9 @@ def config_options(
                 seen[f.name] = section
                 group = titles.get(f.metadata.get("group") or section, (f.metadata.get("group") or section).title())
                 params.append(_option(section, f, types[f.name], getattr(defaults, f.name), group))
+                value = getattr(defaults, f.name)
+                if example is None and isinstance(value, int | float) and not isinstance(value, bool):
+                    example = f"{section}.{f.name}={value}"
         config_group = "Configuration"
         if presets:
             opt = click.Option(
@@ -116,7 +120,7 @@ def config_options(
                 ["--set", "set_values"],
                 multiple=True,
                 metavar="SECTION.KEY=VALUE",
-                help="Override one setting (repeatable), e.g. --set sampling.every=5.",
+                help="Override one setting (repeatable)" + (f", e.g. --set {example}." if example else "."),
             ),
         ):
             opt.group = config_group  # type: ignore[attr-defined]

@@ -28,7 +28,7 @@ import numpy as np
 
 from .._version import __version__
 from ..config import fingerprint
-from ..errors import ConfigError, DatasetError, InputError
+from ..errors import ConfigError, InputError
 from ..io.frames import safe_stem
 from . import shards
 from .manifest import load_manifest
@@ -89,7 +89,7 @@ def export_sc_depth(
                     raise InputError(f"cannot write {stem}_{k}.jpg")
             np.savetxt(f"{stem}_cam.txt", np.asarray(pair["K"], dtype=np.float64).reshape(3, 3), fmt="%.8f")
         if not folders:
-            raise DatasetError(f"{dataset} holds no pairs")
+            raise InputError(f"{dataset} holds no pairs: its preprocess run kept none")
         val = validation_sequences(folders, val_fraction)
         for name, chosen in (
             ("train.txt", [s for s in folders if s not in val]),

@@ -10,7 +10,7 @@ import cv2
 import h5py
 import numpy as np
 
-from ..errors import DatasetError
+from ..errors import DatasetError, InputError
 from ..io import atomic
 from . import shards
 from .manifest import load_manifest
@@ -70,7 +70,7 @@ def contact_sheet(dataset: str | Path, out_png: str | Path, num_pairs: int = 8, 
     """Draw sample pairs side by side with horizontal guide lines; returns the number drawn."""
     refs = list(iter_pair_refs(dataset))
     if not refs:
-        raise DatasetError(f"{dataset} holds no pairs to draw")
+        raise InputError(f"{dataset} holds no pairs to draw: its preprocess run kept none")
     rng = np.random.default_rng(seed)
     picks = sorted(rng.choice(len(refs), size=min(num_pairs, len(refs)), replace=False))
     rows = []

@@ -61,7 +61,17 @@ def read_depth(path: str | Path | StackedDepth, scale: float) -> np.ndarray:
     if raw is None:
         raise InputError(f"cannot read depth map {path}")
     if raw.ndim == 3:
+        if not all(np.array_equal(raw[..., 0], raw[..., c]) for c in range(1, raw.shape[2])):
+            raise InputError(
+                f"depth map {path} has {raw.shape[2]} different channels: a depth PNG holds one (16-bit), "
+                f"this looks like a colour image or a colour-mapped visualisation"
+            )
         raw = raw[..., 0]
+    if raw.dtype != np.uint16:
+        raise InputError(
+            f"depth map {path} is {raw.dtype.name}: depth PNGs hold 16-bit units ({scale:g} per metre here); "
+            f"an 8-bit one is a visualisation, not depth"
+        )
     depth = raw.astype(np.float64) / float(scale)
     depth[(raw == 0) | (raw == 65535)] = np.nan
     return depth

@@ -34,13 +34,22 @@ def kitti_calib_for(seq_path: Path) -> tuple[Path, str] | None:
 
 
 def load_intrinsics_file(path: Path) -> np.ndarray:
-    """A 3x3 K from a whitespace-separated text file; InputError naming the file otherwise."""
+    """A 3x3 K from a whitespace-separated text file, or the top-left 3x3 of a 4x4 whose last row and
+    column are (0, 0, 0, 1) (ScanNet's ``intrinsic/intrinsic_color.txt``); InputError naming the file
+    otherwise."""
     try:
         values = np.array([float(v) for v in Path(path).read_text().split()], dtype=np.float64)
     except (OSError, ValueError) as exc:
         raise InputError(f"intrinsics file {path}: cannot read numbers ({exc})") from exc
+    if values.size == 16:
+        M = values.reshape(4, 4)
+        if not (np.allclose(M[3], [0, 0, 0, 1]) and np.allclose(M[:3, 3], 0)):
+            raise InputError(f"intrinsics file {path}: a 4x4 matrix whose last row and column are not (0, 0, 0, 1)")
+        return check_intrinsics(M[:3, :3], str(path))
     if values.size != 9:
-        raise InputError(f"intrinsics file {path}: expected a 3x3 matrix (9 numbers), found {values.size}")
+        raise InputError(
+            f"intrinsics file {path}: expected a 3x3 matrix (9 numbers) or ScanNet's 4x4 (16), found {values.size}"
+        )
     return check_intrinsics(values.reshape(3, 3), str(path))
 
 

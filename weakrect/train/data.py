@@ -31,7 +31,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..dataset.api import PairReader
 from ..dataset.reader import PairRef, list_pairs
-from ..errors import DatasetError, InputError
+from ..errors import InputError
 from .geometry import scale_intrinsics
 
 #: SC-Depth's input normalisation (SC-SfMLearner ``train.py``, sc_depth_pl ``SC_Depth*.py``), per channel.
@@ -172,7 +172,7 @@ class PairDataset(Dataset):
     list of ``PairRef``. ``size``: the (width, height) the images are resized to, K scaled to match
     (default: the first pair's stored size). ``augment``: True for the default
     :class:`Augmentation` (flip, zoom-and-crop, colour jitter; the same for both images), or an
-    Augmentation. Raises DatasetError when there are no pairs or a shard is unreadable.
+    Augmentation. Raises InputError when there are no pairs, DatasetError when a shard is unreadable.
 
     ``len`` is the number of pairs; ``dataset[i]`` (``-len <= i < len``, IndexError outside, so a
     ``for`` loop ends) is sample i of the current epoch, which visits every pair once. By default
@@ -195,7 +195,10 @@ class PairDataset(Dataset):
     ):
         self.pairs = PairReader(source_refs(source))
         if not self.pairs.refs:
-            raise DatasetError("no pairs to train on")
+            raise InputError(
+                "no pairs: the dataset(s) hold none (their preprocess run kept no pair; `weakrect inspect` shows "
+                "why each candidate was dropped)"
+            )
         self.augmentation = _augmentation(augment)
         self.seed = int(seed)
         self.shuffle = shuffle
@@ -205,6 +208,8 @@ class PairDataset(Dataset):
             h, w = self.read(0)["image0"].shape[:2]
             self.close()
             size = (w, h)
+        if len(size) != 2 or int(size[0]) < 1 or int(size[1]) < 1:
+            raise InputError(f"PairDataset size must be (width, height) in pixels, both >= 1; got {tuple(size)}")
         self.size = (int(size[0]), int(size[1]))
 
     @property

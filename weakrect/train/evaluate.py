@@ -181,9 +181,10 @@ class DepthPredictor:
         self.net.to(self.device).eval()
 
     @torch.no_grad()
-    def __call__(self, rgb: np.ndarray) -> np.ndarray:
-        h, w = rgb.shape[:2]
-        interp = cv2.INTER_AREA if self.size[0] < w else cv2.INTER_LINEAR
+    def __call__(self, rgb: np.ndarray, shape: tuple[int, int] | None = None) -> np.ndarray:
+        """Depth (H, W) of an RGB uint8 frame, at the frame's size or at ``shape`` (H, W)."""
+        h, w = shape if shape is not None else rgb.shape[:2]
+        interp = cv2.INTER_AREA if self.size[0] < rgb.shape[1] else cv2.INTER_LINEAR
         small = cv2.resize(rgb, self.size, interpolation=interp).astype(np.float32) / 255.0
         x = torch.from_numpy(small.transpose(2, 0, 1)).unsqueeze(0).to(self.device)
         if self.normalise:
@@ -229,10 +230,10 @@ def evaluate(
     for frame in find_frames(frames)[::stride]:
         rgb = read_frame_strict(frame.color)
         gt = read_depth(frame.depth, depth_scale)
-        if gt.shape != rgb.shape[:2]:
-            gt = cv2.resize(gt, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
         mask = crop_mask(gt.shape, spec.crop)
-        pred = predictor(rgb)
+        # scored at the ground truth's own size (as monodepth2 and SC-Depth do): shrinking a sparse
+        # LiDAR map to the image's size would drop most of its points
+        pred = predictor(rgb, gt.shape)
         model_rows.append(depth_metrics(pred, gt, min_depth, max_depth, mask))
         correlations.append(disparity_correlation(pred, gt, min_depth, max_depth, mask))
         constant_rows.append(depth_metrics(np.ones_like(gt), gt, min_depth, max_depth, mask))

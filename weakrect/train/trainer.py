@@ -227,6 +227,24 @@ def _dataset_fingerprints(datasets: list[str]) -> list[dict[str, str]]:
     return rows
 
 
+def _check_stored_sizes(datasets: list[str], size: tuple[int, int] | None) -> None:
+    """InputError when the datasets store their pairs at different sizes and no training size is
+    given: training at the first one's would stretch the others' pairs without a word."""
+    if size is not None or len(datasets) < 2:
+        return
+    sizes: dict[tuple[int, int], list[str]] = {}
+    for d in datasets:
+        rectify = load_manifest(d).get("config", {}).get("rectify", {})
+        if "width" in rectify and "height" in rectify:
+            sizes.setdefault((int(rectify["width"]), int(rectify["height"])), []).append(str(d))
+    if len(sizes) > 1:
+        listed = "; ".join(f"{w}x{h}: {', '.join(paths)}" for (w, h), paths in sizes.items())
+        raise InputError(
+            f"the datasets store their pairs at different sizes ({listed}); pass --width and --height to "
+            f"train them all at one size"
+        )
+
+
 def checkpoint_config(ckpt: dict[str, Any]) -> TrainConfig:
     """The TrainConfig a checkpoint was trained with (weakrect 0.1's flat settings are sectioned)."""
     return build_config(sectioned(ckpt["config"]))
@@ -386,8 +404,9 @@ def _train(
     elif last.exists() or (run / MODEL).exists() or (run / "config.json").exists():
         raise ConfigError(f"{run} already holds a training run; pass --resume to continue it or choose another --out")
 
-    train_refs, val_refs = split_pairs(list_pairs(cfg.datasets), cfg.data.val_fraction)
     size = (cfg.data.width, cfg.data.height) if cfg.data.width is not None and cfg.data.height is not None else None
+    _check_stored_sizes(cfg.datasets, size)
+    train_refs, val_refs = split_pairs(list_pairs(cfg.datasets), cfg.data.val_fraction)
     train_set = PairDataset(
         train_refs, size, Augmentation() if cfg.data.augment else None, cfg.optim.seed, shuffle=True
     )
