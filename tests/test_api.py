@@ -364,7 +364,7 @@ def test_pair_dataset_sources_and_augmentation(dataset):
         weakrect.PairDataset([dataset, 3])
     with pytest.raises(InputError):
         weakrect.PairDataset(dataset, augment="yes")
-    with pytest.raises(DatasetError):
+    with pytest.raises(InputError, match="no pairs"):
         weakrect.PairDataset([])
     opened.close()
 

@@ -169,3 +169,37 @@ def test_seven_scenes_end_to_end(seven_scenes, tmp_path):
     residual = residual_rotations_deg(tmp_path / "ds", seven_scenes)
     # the data's README: colour-image rotations agree with its depth-camera poses to about 1 deg; 1.5 deg median
     assert np.median(residual) <= 1.5
+
+
+def test_a_second_ransac_flags_a_pair_whose_matches_leave_the_rotation_loose(seven_scenes):
+    """7-Scenes frames 70 and 80: about 100 matches on a narrow, blurred view, where one LO-RANSAC
+    lands 0.4 to 7 deg from the ground truth depending on its seed, each pose about as well supported.
+    The second opinion (``pose.second_opinion``, a RANSAC from another seed) makes most of those pairs
+    ambiguous (rejected here; the graph settles them otherwise), and leaves a well-conditioned pair
+    (frames 20 and 30) as it was, seed for seed."""
+    import cv2
+
+    from weakrect.preprocess import matching, pair
+
+    K = np.loadtxt(seven_scenes / "camera-intrinsics.txt")
+    on = PreprocessConfig()
+    off = PreprocessConfig.from_dict({"pose": {"second_opinion": False}})
+    feats = {
+        i: matching.extract_features(
+            cv2.imread(str(seven_scenes / f"frame-{i:06d}.color.jpg"), cv2.IMREAD_GRAYSCALE), on.matching
+        )
+        for i in (20, 30, 70, 80)
+    }
+
+    def errors(i, j, cfg):
+        R_gt, _ = gt_relative(seven_scenes, f"frame-{i:06d}.color.jpg", f"frame-{j:06d}.color.jpg")
+        views = [pair.two_view(feats[i], feats[j], K, None, (640, 480), cfg, seed=s) for s in range(16)]
+        return [None if v.reason else geometry.rotation_angle_deg(v.R @ R_gt.T) for v in views]
+
+    loose_off, loose_on = errors(70, 80, off), errors(70, 80, on)
+    far_off = sum(e is not None and e > 2 for e in loose_off)
+    far_on = sum(e is not None and e > 2 for e in loose_on)
+    assert sum(e is not None for e in loose_off) >= 14 and far_off >= 6  # one RANSAC: kept, often far off
+    assert sum(e is not None for e in loose_on) <= 8 and far_on <= far_off // 2
+    firm_off, firm_on = errors(20, 30, off), errors(20, 30, on)
+    assert None not in firm_on and firm_on == firm_off and max(firm_on) < 0.5

@@ -16,7 +16,7 @@ from .. import geometry
 from ..dataset import shards
 from . import filters, matching, rectify
 from .config import PreprocessConfig
-from .pose import estimate_pose
+from .pose import PoseEstimate, estimate_pose, rival_pose
 
 
 @dataclass
@@ -26,7 +26,8 @@ class TwoView:
     ``points0``/``points1``: (N, 2) float64 undistorted pixels of the matches (source frames, OpenCV
     convention); ``R``, ``t``: ``X1 = R @ X0 + t`` with t a unit vector (None when estimation
     failed); ``reason``: why the pairwise filter rejects the pair (None when it keeps it);
-    ``rivals``: (M, 3, 3) the rotations of the planar poses that explain the inliers about as well
+    ``rivals``: (M, 3, 3) the rotations of the poses that explain the matches about as well: a second
+    RANSAC's far-off pose (``pose.rival_pose``) and the planar poses of the inliers' homography
     (``geometry.planar_rivals``), of which ``ambiguity_deg`` is the largest gap to R.
     """
 
@@ -90,20 +91,40 @@ def two_view(
         timings["pose"] += time.perf_counter() - t0
         view.reason = filters.ESTIMATION_FAILED
         return view
+    pose, second = _second_opinion(p0, p1, K, image_size, config, seed, pose)
     inl = pose.inlier_mask
     view.R, view.t, view.num_inliers = pose.R, pose.t, pose.num_inliers
     view.parallax_px = (
         float(np.median(geometry.rotation_removed_parallax_px(p0[inl], p1[inl], K, pose.R))) if inl.any() else 0.0
     )
-    view.rivals = geometry.planar_rivals(
+    planar = geometry.planar_rivals(
         p0[inl], p1[inl], K, pose.R, pose.t, config.pose.max_error_px, config.filter.rival_cost_ratio
     )
+    view.rivals = planar if second is None else np.concatenate([second[None], planar])
     view.ambiguity_deg = geometry.planar_ambiguity_deg(pose.R, view.rivals)
     timings["pose"] += time.perf_counter() - t0
     view.reason = filters.pose_rejection(
         view.num_matches, view.num_inliers, view.ambiguity_deg, view.parallax_px, config.filter
     )
     return view
+
+
+def _second_opinion(p0, p1, K, image_size, config: PreprocessConfig, seed: int, pose: PoseEstimate):
+    """The better supported of ``pose`` and the second RANSAC's far-off pose (``pose.rival_pose``),
+    and the other one's rotation when it is a rival: within ``filter.rival_cost_ratio`` of the better
+    one's MSAC cost on every match (None when there is no such pose)."""
+    if not config.pose.second_opinion:
+        return pose, None
+    other = rival_pose(p0, p1, K, image_size, config.pose, seed, pose, config.filter.max_ambiguity_deg)
+    if other is None:
+        return pose, None
+    threshold = config.pose.max_error_px
+    cost, other_cost = (
+        geometry.msac_cost(geometry.sampson_error_px(p0, p1, K, q.R, q.t), threshold) for q in (pose, other)
+    )
+    if other_cost < cost:
+        pose, other, cost, other_cost = other, pose, other_cost, cost
+    return pose, (other.R if other_cost <= config.filter.rival_cost_ratio * cost else None)
 
 
 def pairwise_pose(view: TwoView) -> PairPose | None:

@@ -9,7 +9,7 @@ from typing import ClassVar
 import numpy as np
 
 from ..config import check, setting
-from ..geometry import refine_pose, sampson_error_px
+from ..geometry import refine_pose, rotation_angle_deg, sampson_error_px
 from . import colmap_adapter
 
 
@@ -50,6 +50,11 @@ class PoseConfig:
         "First refinement on a seeded subset of this many inliers (0 = all); the final one uses every tight match.",
     )
     seed: int = setting(0, "RANSAC seed (reruns give identical output).")
+    second_opinion: bool = setting(
+        True,
+        "A second RANSAC from another seed; a pose it finds about as well supported but more than "
+        "filter.max_ambiguity_deg away is a rival (the pair ambiguous: rejected, or settled by the graph).",
+    )
 
     def validate(self) -> None:
         check(self, "max_error_px", self.max_error_px > 0, "must be > 0")
@@ -99,12 +104,62 @@ def estimate_pose(
     """
     if len(points0) < 5:
         return None
-    stream = (config.seed * 1_000_003 + seed) % (2**31 - 1)
+    stream = _stream(config, seed)
+    result = _ransac(points0, points1, K, image_size, config, stream)
+    if result is None:
+        return None
+    return _refined(points0, points1, K, config, stream, result.R, result.t)
+
+
+# the second RANSAC of rival_pose draws its own sample and stream
+_SECOND_OPINION = 0x2545F491
+
+
+def rival_pose(
+    points0: np.ndarray,
+    points1: np.ndarray,
+    K: np.ndarray,
+    image_size: tuple[int, int],
+    config: PoseConfig,
+    seed: int,
+    pose: PoseEstimate,
+    min_gap_deg: float,
+) -> PoseEstimate | None:
+    """A second opinion on ``pose``: LO-RANSAC again from another seed (another sample of the matches,
+    other minimal sets). Where the matches fix the pose it lands on the same one; where they leave it
+    loose, as a small, narrow view does between a turn and a sideways step, it can land a few degrees
+    away with about the same support, and the pair's rotation is then not to be trusted. Returns
+    that other pose, refined, when its rotation lies more than ``min_gap_deg`` from ``pose``'s, else
+    None. Costs one RANSAC; the refinement runs only for a pose that far away."""
+    stream = _stream(config, seed ^ _SECOND_OPINION)
+    # on half as many matches: a second opinion needs the basin the matches lead to, not the finest
+    # pose in it (the refinement, on every match, gives that), and costs half the time
+    result = _ransac(points0, points1, K, image_size, config, stream, (config.ransac_max_points or len(points0)) // 2)
+    if result is None or rotation_angle_deg(result.R @ pose.R.T) <= 0.5 * min_gap_deg:
+        return None
+    other = _refined(points0, points1, K, config, stream, result.R, result.t)
+    return other if rotation_angle_deg(other.R @ pose.R.T) > min_gap_deg else None
+
+
+def _stream(config: PoseConfig, seed: int) -> int:
+    return (config.seed * 1_000_003 + seed) % (2**31 - 1)
+
+
+def _ransac(
+    points0: np.ndarray,
+    points1: np.ndarray,
+    K: np.ndarray,
+    image_size: tuple[int, int],
+    config: PoseConfig,
+    stream: int,
+    max_points: int | None = None,
+) -> colmap_adapter.RelativePose | None:
+    max_points = config.ransac_max_points if max_points is None else max(20, max_points)
     sample = np.arange(len(points0))
-    if config.ransac_max_points and len(points0) > config.ransac_max_points:
-        # Hypotheses are found and scored on a seeded subset; the refinements below use every match.
-        sample = np.sort(np.random.default_rng(stream).choice(len(points0), config.ransac_max_points, replace=False))
-    result = colmap_adapter.estimate_relative_pose(
+    if max_points and len(points0) > max_points:
+        # Hypotheses are found and scored on a seeded subset; the refinements use every match.
+        sample = np.sort(np.random.default_rng(stream).choice(len(points0), max_points, replace=False))
+    return colmap_adapter.estimate_relative_pose(
         points0[sample],
         points1[sample],
         K,
@@ -115,9 +170,18 @@ def estimate_pose(
         confidence=config.confidence,
         seed=stream,
     )
-    if result is None:
-        return None
-    R, t = result.R, result.t
+
+
+def _refined(
+    points0: np.ndarray,
+    points1: np.ndarray,
+    K: np.ndarray,
+    config: PoseConfig,
+    stream: int,
+    R: np.ndarray,
+    t: np.ndarray,
+) -> PoseEstimate:
+    """``(R, t)`` refined (``estimate_pose``), with its inliers recounted."""
     err = sampson_error_px(points0, points1, K, R, t)
     if config.refine:
         # First on the RANSAC inliers, then on the matches within 3 sigma of the inliers' own noise
