@@ -238,13 +238,13 @@ def test_raw_gt_tum_and_kitti_layouts_agree(small_synthetic, tmp_path):
 
     tum = _make_tum(src, tmp_path / "tum" / "fr1_room")
     s_tum = stats.compute_stats(tmp_path / "tum", every=1, num_samples=500)
-    assert list(s_tum["sequences"]) == ["fr1_room"]
+    assert list(s_tum["sequences"]) == ["fr1_room/rgb"]  # the frame folder, as preprocess names it
     assert groundtruth.load_gt_sequence(tum, "x").layout == "tum"
     assert _key(s_tum) == _key(base)
 
     _make_kitti(src, tmp_path / "kitti" / "00")
     s_k = stats.compute_stats(tmp_path / "kitti", every=1, num_samples=500, depth_scale=1000)
-    assert s_k["pairs"][0]["frame0"] == "image_2/000000.png"
+    assert s_k["pairs"][0]["sequence"] == "00/image_2" and s_k["pairs"][0]["frame0"] == "000000.png"
     assert _key(s_k) == _key(base)
 
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from ..io.intrinsics import parse_intrinsics_option
 from ..stats import run_stats
+from ..stats.measure import skip_note
 from .app import main
 
 
@@ -58,7 +59,8 @@ def table(stats: dict[str, Any], compare: dict[str, Any] | None = None) -> str:
     "--every",
     type=click.IntRange(min=1),
     default=10,
-    help="Raw sources: key frame every N frames; pairs are adjacent key frames.",
+    help="Raw sources: key frame every N frames (by frame index, as preprocess --every); pairs are adjacent key "
+    "frames, those whose frame lacks ground truth skipped and counted.",
 )
 @click.option(
     "--depth-scale",
@@ -79,7 +81,10 @@ def table(stats: dict[str, Any], compare: dict[str, Any] | None = None) -> str:
 )
 @click.option("--max-pairs", type=click.IntRange(min=0), default=0, help="Measure at most N pairs (0 = all).")
 @click.option(
-    "--intrinsics", default=None, help="fx,fy,cx,cy or a 3x3 file for raw sequences (default: each sequence's file)."
+    "--intrinsics",
+    default=None,
+    help="fx,fy,cx,cy or a 3x3 file for raw sequences (default: each sequence's file, as preprocess reads it); "
+    "with --gt-root only needed for pairs that store no K_source.",
 )
 @click.option(
     "--compare",
@@ -138,6 +143,8 @@ def stats_command(
     cmp = result.pop("_compare")
     click.echo(table(result, cmp))
     click.echo("flows in source-frame pixels")
+    if result.get("num_skipped"):
+        click.echo(f"{skip_note(result['skipped_pairs'])}; each is listed in stats.json's skipped_pairs")
     if result["input"] == "dataset" and result["source"] == "matches":
         points = [p["num_points"] for p in result["pairs"] if p.get("num_points")]
         click.echo(

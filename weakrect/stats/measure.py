@@ -27,11 +27,14 @@ Three sources, detected automatically:
 
 ``raw_gt``
     raw sequences with ground-truth depth and poses (7-Scenes layout, TUM RGB-D, KITTI odometry
-    poses file); pairs are adjacent key frames, one every ``every`` frames (the paper's "Original").
+    poses file); pairs are adjacent key frames, one every ``every`` frames (the paper's "Original"),
+    chosen on the frame index of the sequence's frame folder as ``preprocess --every`` chooses them;
+    a pair whose frames lack a pose, or whose first frame lacks depth, is skipped and counted.
 ``dataset_gt``
     a weakrect dataset plus ``gt_root``: each stored pair's ground truth expressed in the rectified
     cameras, ``R' = R1 R_gt R0^T``, ``t' = R1 t_gt``, flows in the stored images with the stored K
-    (the paper's "Rectified"). Source pixels with valid depth are undistorted with the dataset's
+    (the paper's "Rectified"); a pair whose frames lack ground truth is skipped and counted. Source
+    pixels with valid depth are undistorted with the dataset's
     ``--distortion`` (its manifest) before ``H0``, which is defined on undistorted pixels, takes them
     into the stored image.
 ``matches``
@@ -44,6 +47,7 @@ Three sources, detected automatically:
 from __future__ import annotations
 
 import os
+from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -59,12 +63,14 @@ from ..errors import ConfigError, DatasetError, InputError
 from ..geometry import rotation_flow_split
 from ..io import video
 from ..io.frames import read_frame
-from ..io.groundtruth import GTSequence, detect_layout, find_gt_sequences, load_gt_sequence
+from ..io.groundtruth import GTSequence, detect_layout, find_gt_sequences, frame_folders, load_gt_sequence
 from ..io.sequences import Sequence, discover_sequences, sequence_name, walk_folders, walk_sequences
 from ..preprocess.matching import MatchingConfig, extract_features, match_pair
+from ..preprocess.output import RUN_FILE, STATE_DIR, WORK_DIR
 from ..preprocess.pose import PoseConfig, estimate_pose
 from ..preprocess.rectify import undistort_points
-from .pairs import PairStats, pair_stats
+from ..preprocess.sampling import key_frame_indices
+from .pairs import SKIP_REASONS, PairStats, SkippedPair, pair_stats
 from .summary import histogram, summarise
 
 SOURCES = ("raw_gt", "dataset_gt", "matches")
@@ -178,48 +184,78 @@ def _rng(seed: int, k: int) -> np.random.Generator:
     return np.random.default_rng([seed, k])
 
 
-def raw_gt_pairs(seqs: list[GTSequence], every: int, num_samples: int, seed: int) -> Iterator[PairStats]:
-    """The paper's "Original": adjacent key frames (one every ``every`` frames) with ground-truth pose and depth."""
+def raw_gt_pairs(seqs: list[GTSequence], every: int, num_samples: int, seed: int) -> Iterator[PairStats | SkippedPair]:
+    """The paper's "Original": adjacent key frames, one every ``every`` frames of the sequence's frame
+    folder (the key frames of ``preprocess --every``, chosen on the frame index whatever ground truth the
+    frames have), measured with their ground-truth pose and depth; a pair whose frame lacks them is
+    yielded as a :class:`SkippedPair`."""
     k = 0
     for s in seqs:
-        keys = list(range(0, len(s.frames), every))
+        keys = key_frame_indices(len(s.frames), every)
         for i, j in zip(keys[:-1], keys[1:]):
+            k += 1  # the pair's own seed, whatever the pairs before it had
+            reason = s.missing(i, j)
+            if reason is not None:
+                yield SkippedPair(s.name, s.frames[i], s.frames[j], reason)
+                continue
             R, t = s.relative(i, j)
             depth = s.depth(i)
             valid = np.isfinite(depth) & (depth > 0)
-            pts = sample_valid_pixels(valid, num_samples, _rng(seed, k))
+            pts = sample_valid_pixels(valid, num_samples, _rng(seed, k - 1))
             d = depth[pts[:, 1].astype(int), pts[:, 0].astype(int)]
             rot, trans, kept = gt_flows(s.K, R, t, pts, d)
             parallax = constant_depth_residual(s.K, R, t, pts[kept], trans)
-            k += 1
             ps = pair_stats(s.name, s.frames[i], s.frames[j], R, t, rot, trans, True, parallax)
-            if ps:
-                yield ps
+            yield ps or SkippedPair(s.name, s.frames[i], s.frames[j], "no_valid_depth")
+
+
+def _gt_folder_of(folder: Path) -> tuple[Path, Path] | None:
+    """``(ground-truth folder, frame folder)`` when ``folder`` is the frame folder of ground truth: it holds
+    the ground truth itself (7-Scenes), or the folder above it does and has it as a frame folder (TUM
+    ``rgb/``, KITTI ``image_N/``, 7-Scenes ``color/``)."""
+    if not folder.is_dir():
+        return None
+    layout = detect_layout(folder)
+    if layout is not None and folder in frame_folders(folder, layout):
+        return folder, folder
+    layout = detect_layout(folder.parent)
+    if layout is not None and folder in frame_folders(folder.parent, layout):
+        return folder.parent, folder
+    return None
 
 
 def _resolve_gt(cache: dict, gt_root: Path, name: str, depth_scale, intrinsics) -> GTSequence:
+    """The ground truth of a dataset's sequence ``name`` below ``gt_root``: its frame folder is
+    ``gt_root/name``, ``gt_root`` itself when it bears the name, or the one folder below ``gt_root`` whose
+    path ends in the name (a dataset made from one sequence, measured against a root above it). Loaded
+    without requiring intrinsics: a dataset's pairs carry their source K."""
     if name in cache:
         return cache[name]
-    # the sequence itself, or (TUM: frames in rgb/) the folder above it; RAW_ROOT itself when it bears the name
-    cands = list(dict.fromkeys([gt_root / name, (gt_root / name).parent, gt_root / Path(name).name]))
-    if gt_root.name == Path(name).name:
-        cands.append(gt_root)
-    for c in cands:
-        if c.is_dir() and detect_layout(c) is not None:
-            cache[name] = load_gt_sequence(c, name, depth_scale, intrinsics)
-            return cache[name]
-    # a dataset made from one sequence, measured against a root above it: the one folder ending in its name
-    below = [
-        folder
-        for folder, _ in walk_folders(gt_root)
-        if folder.as_posix().endswith("/" + name) and detect_layout(folder) is not None
-    ]
-    if len(below) == 1:
-        cache[name] = load_gt_sequence(below[0], name, depth_scale, intrinsics)
-        return cache[name]
-    raise InputError(
-        f"--gt-root {gt_root}: no ground truth for sequence {name!r} (looked in {', '.join(str(c) for c in cands)})"
-    )
+    leaf = Path(name).name
+    cands = list(dict.fromkeys([gt_root / name, gt_root / leaf] + ([gt_root] if gt_root.name == leaf else [])))
+    found = next((hit for c in cands if (hit := _gt_folder_of(c)) is not None), None)
+    if found is None:
+        below = list(
+            dict.fromkeys(
+                hit
+                for folder, _ in walk_folders(gt_root)
+                if folder.as_posix().endswith("/" + name) and (hit := _gt_folder_of(folder)) is not None
+            )
+        )
+        if len(below) > 1:
+            raise InputError(
+                f"--gt-root {gt_root}: the ground truth of sequence {name!r} is ambiguous: "
+                f"{', '.join(str(f) for _, f in below)}; pass the one it was made from as --gt-root"
+            )
+        found = below[0] if below else None
+    if found is None:
+        raise InputError(
+            f"--gt-root {gt_root}: no ground truth for sequence {name!r} (looked in {', '.join(str(c) for c in cands)} "
+            f"and below {gt_root})"
+        )
+    folder, frame_dir = found
+    cache[name] = load_gt_sequence(folder, name, depth_scale, intrinsics, frame_dir, require_intrinsics=False)
+    return cache[name]
 
 
 def dataset_settings(dataset: Path) -> tuple[MatchingConfig, PoseConfig, np.ndarray | None]:
@@ -252,9 +288,10 @@ def dataset_gt_pairs(
     max_pairs: int = 0,
     depth_scale: float | None = None,
     intrinsics: np.ndarray | None = None,
-) -> Iterator[PairStats]:
+) -> Iterator[PairStats | SkippedPair]:
     """The paper's "Rectified": each stored pair's ground truth in the rectified cameras and stored images,
-    in source pixels (``to_source_px``)."""
+    in source pixels (``to_source_px``); a pair whose frame lacks ground truth (a pose, the first frame's
+    depth) is yielded as a :class:`SkippedPair`."""
     cache: dict[str, GTSequence] = {}
     dist = dataset_settings(dataset)[2]
     for k, p in _dataset_refs(dataset, max_pairs):
@@ -263,10 +300,19 @@ def dataset_gt_pairs(
                 f"{dataset}: pair {p['sequence']} {p['frame0']}-{p['frame1']} has no H0 (source -> stored homography)"
             )
         s = _resolve_gt(cache, gt_root, p["sequence"], depth_scale, intrinsics)
-        i, j = s.index(p["frame0"]), s.index(p["frame1"])
+        i, j = s.find(p["frame0"]), s.find(p["frame1"])
+        reason = "not_in_ground_truth" if i is None or j is None else s.missing(i, j)
+        if reason is not None:
+            yield SkippedPair(p["sequence"], p["frame0"], p["frame1"], reason)
+            continue
         R_gt, t_gt = s.relative(i, j)
         R0, R1, K, H0 = p["R0"], p["R1"], p["K"], p["H0"]
         Ks = p.get("K_source", s.K)
+        if Ks is None:
+            raise InputError(
+                f"{dataset}: pair {p['sequence']} {p['frame0']}-{p['frame1']} stores no K_source (an older dataset) "
+                f"and {s.frame_dir} has no intrinsics file; pass --intrinsics"
+            )
         R, t = R1 @ R_gt @ R0.T, R1 @ t_gt
         h, w = p["image0"].shape[:2]
         depth = s.depth(i)
@@ -287,8 +333,7 @@ def dataset_gt_pairs(
         parallax = constant_depth_residual(K, R, t, q[kept], trans)
         rot, trans, parallax = (to_source_px(f, K, Ks) for f in (rot, trans, parallax))
         ps = pair_stats(p["sequence"], p["frame0"], p["frame1"], R, t, rot, trans, True, parallax)
-        if ps:
-            yield ps
+        yield ps or SkippedPair(p["sequence"], p["frame0"], p["frame1"], "no_valid_depth")
 
 
 def _match_one(
@@ -322,7 +367,7 @@ def _match_one(
     return pair_stats(seq, f0, f1, pose.R, pose.t, rot, trans, False, parallax)
 
 
-def dataset_match_pairs(dataset: Path, seed: int, max_pairs: int = 0) -> Iterator[PairStats]:
+def dataset_match_pairs(dataset: Path, seed: int, max_pairs: int = 0) -> Iterator[PairStats | SkippedPair]:
     """A dataset without ground truth: the rotation left, re-estimated from the stored images with the
     dataset's own matching and pose settings; flows in source pixels."""
     mcfg, pcfg, _ = dataset_settings(dataset)  # the stored images are undistorted already
@@ -344,13 +389,12 @@ def dataset_match_pairs(dataset: Path, seed: int, max_pairs: int = 0) -> Iterato
             pcfg,
             p["K_source"],
         )
-        if ps:
-            yield ps
+        yield ps or SkippedPair(p["sequence"], p["frame0"], p["frame1"], "unmatched")
 
 
 def raw_match_pairs(
     root: Path, every: int, seed: int, max_pairs: int = 0, intrinsics: np.ndarray | None = None
-) -> Iterator[PairStats]:
+) -> Iterator[PairStats | SkippedPair]:
     """Raw sequences without ground truth (frame folders or videos): adjacent key frames, matched."""
     mcfg, pcfg = MatchingConfig(), PoseConfig()
     k = 0
@@ -361,10 +405,11 @@ def raw_match_pairs(
                 if max_pairs and k >= max_pairs:
                     return
                 k += 1
-                if previous[1] is not None and image is not None:
+                if previous[1] is None or image is None:
+                    yield SkippedPair(s.name, previous[0], name, "unreadable")
+                else:
                     ps = _match_one(previous[1], image, s.K, s.name, previous[0], name, seed + k, mcfg, pcfg)
-                    if ps:
-                        yield ps
+                    yield ps or SkippedPair(s.name, previous[0], name, "unmatched")
             previous = (name, image)
 
 
@@ -383,12 +428,9 @@ def _key_frames(s: Sequence, every: int) -> Iterator[tuple[str, np.ndarray | Non
 def _refuse_mixed_sources(root: Path, gts: list[GTSequence]) -> None:
     """InputError when some sequences below ``root`` have ground truth and others do not: one run
     measures one source (the ground truth's flows or the matches'), and would drop the others."""
-    with_gt = [g.path.resolve() for g in gts]
-    others = [
-        path
-        for path, _ in walk_sequences(root)
-        if not any(path.resolve() == g or g in path.resolve().parents for g in with_gt)
-    ]
+    # as walked from root, links not resolved: a sequence's rgb/ may be a link to frames kept elsewhere
+    with_gt = [g.path for g in gts]
+    others = [path for path, _ in walk_sequences(root) if not any(path == g or g in path.parents for g in with_gt)]
     if others:
         listed = ", ".join(sequence_name(p, root) for p in others)
         raise InputError(
@@ -421,6 +463,11 @@ def compute_stats(
     if not src.exists():
         raise InputError(f"source {src} does not exist")
     is_dataset = (src / MANIFEST).is_file()
+    if not is_dataset and _unfinished_output(src):
+        raise InputError(
+            f"{src} is not a finished weakrect dataset: no {MANIFEST} (a `weakrect preprocess` into it was "
+            "interrupted or is still working; rerun the same command to finish it)"
+        )
     if gt_root is not None and not is_dataset:
         raise InputError(f"--gt-root applies to a weakrect dataset; {src} has no {MANIFEST}")
     if gt_root is not None and not Path(gt_root).is_dir():
@@ -442,14 +489,18 @@ def compute_stats(
             kind = "matches"
             it = raw_match_pairs(src, every, seed, max_pairs, intrinsics)
     pairs: list[PairStats] = []
+    skipped: list[SkippedPair] = []
     for ps in it:
         if max_pairs and len(pairs) >= max_pairs:
             break
+        if isinstance(ps, SkippedPair):
+            skipped.append(ps)
+            continue
         pairs.append(ps)
         if progress:
             progress(ps)
     if not pairs:
-        raise InputError(f"{src}: no pair could be measured")
+        raise InputError(f"{src}: no pair could be measured" + (f"; {skip_note(skipped)}" if skipped else ""))
     per_seq: dict[str, Any] = {}
     for name in dict.fromkeys(p.sequence for p in pairs):
         per_seq[name] = summarise([p for p in pairs if p.sequence == name])
@@ -473,5 +524,25 @@ def compute_stats(
             "max_pairs": max_pairs,
         },
         "pairs": [p.as_dict() for p in pairs],
+        # pairs the source yields that could not be measured: how many, why (pairs.SKIP_REASONS), which
+        "num_skipped": len(skipped),
+        "skipped": dict(Counter(p.reason for p in skipped)),
+        "skipped_pairs": [p.as_dict() for p in skipped],
     }
     return out
+
+
+def skip_note(skipped: list[SkippedPair] | list[dict[str, Any]]) -> str:
+    """One line saying how many pairs were skipped and why (``SkippedPair``s or their stats.json dicts)."""
+    reasons = Counter(p.reason if isinstance(p, SkippedPair) else p["reason"] for p in skipped)
+    why = "; ".join(f"{n} {r}, {SKIP_REASONS.get(r, r)}" for r, n in reasons.most_common())
+    return f"skipped {len(skipped)} pair(s) that could not be measured: {why}"
+
+
+def _unfinished_output(folder: Path) -> bool:
+    """Whether a folder without a manifest is a ``preprocess`` OUTPUT (its run file, state or work folder,
+    or shards): a dataset being made, or whose run was interrupted."""
+    if not folder.is_dir():
+        return False
+    marks = [folder / RUN_FILE, folder / STATE_DIR, folder / WORK_DIR]
+    return any(m.exists() for m in marks) or any((folder / shards.SHARD_DIR).glob("*.h5"))

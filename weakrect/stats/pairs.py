@@ -27,6 +27,30 @@ class PairStats:
         return dict(self.__dict__)
 
 
+# Why a pair was not measured (stats.json's ``skipped``), and what each reason means
+SKIP_REASONS = {
+    "no_pose": "a frame has no ground-truth pose (TUM: none within 20 ms of it; 7-Scenes: pose file missing or inf)",
+    "no_depth": "the first frame has no depth map",
+    "not_in_ground_truth": "a frame is not among the ground truth's frames",
+    "no_valid_depth": "no pixel with valid depth (for a dataset: inside the stored image)",
+    "unmatched": "too few matches, or no pose from them",
+    "unreadable": "a frame could not be read",
+}
+
+
+@dataclass
+class SkippedPair:
+    """A pair a source yields but that cannot be measured, and why (a key of ``SKIP_REASONS``)."""
+
+    sequence: str
+    frame0: str
+    frame1: str
+    reason: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
 def pair_stats(
     seq: str,
     f0: str,
