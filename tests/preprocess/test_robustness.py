@@ -147,7 +147,8 @@ def test_different_configuration_is_refused_unless_overwrite(small_synthetic, re
     assert (tmp_path / "mine" / "thesis.tex").read_text() == "precious"
 
 
-def test_corrupt_frames_are_skipped_and_counted(small_synthetic, tmp_path):
+def test_corrupt_frames_are_skipped_and_counted(small_synthetic, tmp_path, caplog):
+    """Counted per pair, reported once a frame (however many units it is in)."""
     raw = tmp_path / "room"
     shutil.copytree(small_synthetic["dir"], raw)
     (raw / "frame-000020.color.png").write_bytes(b"")
@@ -160,6 +161,8 @@ def test_corrupt_frames_are_skipped_and_counted(small_synthetic, tmp_path):
     assert seq["corrupt_frames"] == ["frame-000020.color.png", "frame-000040.color.png"]
     assert seq["rejected"]["corrupt_frame"] == 9  # every pair touching either frame
     assert "frame-000020.color.png" in r.output
+    warnings = [rec.getMessage() for rec in caplog.records if "corrupt or unreadable frame" in rec.getMessage()]
+    assert sorted(warnings) == [f"corrupt or unreadable frame skipped: room/{f}" for f in seq["corrupt_frames"]]
     for path, group in reader.iter_pair_refs(tmp_path / "ds"):
         with h5py.File(path) as f:
             assert {f[group].attrs["frame0"], f[group].attrs["frame1"]}.isdisjoint(seq["corrupt_frames"])

@@ -123,6 +123,21 @@ def test_frames_in_a_color_and_depth_folder(tmp_path):
         find_frames(tmp_path / "color")
 
 
+def test_frames_of_a_kitti_sequence_with_its_depth_folder(tmp_path):
+    """A KITTI sequence's image_2/ (else image_0/) beside depth/, matched by stem, as stats reads it."""
+    (tmp_path / "image_2").mkdir()
+    (tmp_path / "image_0").mkdir()
+    (tmp_path / "depth").mkdir()
+    for name in ("000000", "000001", "000002"):
+        cv2.imwrite(str(tmp_path / "image_2" / f"{name}.png"), np.zeros((8, 8, 3), np.uint8))
+        cv2.imwrite(str(tmp_path / "image_0" / f"{name}.png"), np.zeros((8, 8), np.uint8))
+    for name, metres in (("000000", 2.0), ("000002", 4.0)):  # 000001 has no depth: not scored
+        cv2.imwrite(str(tmp_path / "depth" / f"{name}.png"), np.full((8, 8), metres * 256, np.uint16))
+    frames = find_frames(tmp_path)
+    assert [f.color.relative_to(tmp_path).as_posix() for f in frames] == ["image_2/000000.png", "image_2/000002.png"]
+    assert read_depth(frames[1].depth, PROTOCOLS["kitti"].depth_scale) == pytest.approx(np.full((8, 8), 4.0))
+
+
 def test_frames_beside_one_stacked_depth_npy(tmp_path):
     """SC-SfMLearner's nyu_test: color/ beside depth.npy, (frames, H, W) metres in the frames' order."""
     (tmp_path / "color").mkdir()

@@ -261,6 +261,12 @@ def test_two_datasets_with_a_validation_sequence(synth, tmp_path):
     assert len(val) == 1 and val[0]["step"] == 1 and {"loss", "photo", "geometry", "smooth"} <= set(val[0])
 
 
+def test_a_validation_fraction_with_one_sequence_says_it_gives_no_validation(synth, tmp_path, caplog):
+    train(_config(synth, tmp_path / "run", steps=1, val_fraction=0.5))
+    assert any("gives no validation pairs" in r.getMessage() and "have 1;" in r.getMessage() for r in caplog.records)
+    assert not [r for r in _metrics(tmp_path / "run") if r["split"] == "val"]
+
+
 def test_pretrained_resnet18_weights_load_into_both_encoders(tmp_path):
     # a state dict in torchvision's resnet18 format, classifier included
     source = ResNet18Encoder(3)

@@ -210,7 +210,7 @@ REASON_TEXT = {
     "estimation_failed": ("failed", "estimation failed"),
     "too_few_inliers": ("inliers", "too few inliers"),
     "low_inlier_ratio": ("inl.ratio", "low inlier ratio"),
-    "degenerate": ("planar", "planar scene makes the rotation ambiguous"),
+    "degenerate": ("ambiguous", "the rotation is ambiguous (a planar view, or a second RANSAC finds another pose)"),
     "graph_inconsistent": ("graph", "the pair's matches contradict the rotation the sequence graph gives it"),
     "low_parallax": ("parallax", "too little translation (near-pure rotation or static)"),
     "crop_too_small": ("crop", "overlap crop too small"),

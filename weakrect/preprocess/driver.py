@@ -393,10 +393,14 @@ def _run(out, plans, config, fp, intrinsics, distortion, overwrite, progress, pr
     def run(tasks, count: int):
         yield from run_tasks(tasks, count, execution_cfg.jobs, execution_cfg.backend, execution_cfg.scheduler)
 
+    warned: set[tuple[str, str]] = set()  # a frame shared by several units is reported once
+
     def done(result: dict[str, Any]) -> None:
         if result["kind"] == "unit":
             for frame in result["corrupt_frames"]:
-                log.warning("corrupt or unreadable frame skipped: %s/%s", result["sequence"], frame)
+                if (result["sequence"], frame) not in warned:
+                    warned.add((result["sequence"], frame))
+                    log.warning("corrupt or unreadable frame skipped: %s/%s", result["sequence"], frame)
             results.append(result)
         progress(result["kind"], **result)
         in_flight[result["sequence"]] -= 1

@@ -407,6 +407,13 @@ def _train(
     size = (cfg.data.width, cfg.data.height) if cfg.data.width is not None and cfg.data.height is not None else None
     _check_stored_sizes(cfg.datasets, size)
     train_refs, val_refs = split_pairs(list_pairs(cfg.datasets), cfg.data.val_fraction)
+    if cfg.data.val_fraction > 0 and not val_refs:
+        log.warning(
+            "--val-fraction %g gives no validation pairs: the split holds out whole sequences, and these "
+            "datasets have %d; every pair trains",
+            cfg.data.val_fraction,
+            len({r.sequence for r in train_refs}),
+        )
     train_set = PairDataset(
         train_refs, size, Augmentation() if cfg.data.augment else None, cfg.optim.seed, shuffle=True
     )
