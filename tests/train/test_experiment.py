@@ -617,3 +617,253 @@ def test_the_protocol_scores_the_users_held_out_frames(tmp_path, monkeypatch):
     data = experiment.prepare_data(out, TINY)
     run_one = experiment.run_one(out, "rectified", 0, data, replace(TINY, protocol="nyu"), None)
     assert seen == ["nyu"] * 2 and run_one["curve"]["step"] == [2, 4]  # step 2, then step 4 (also the final)
+
+
+def _drop_frames(folder: Path, stems: list[str]) -> None:
+    for stem in stems:
+        for f in folder.glob(f"{stem}.*"):
+            f.unlink()
+
+
+def test_a_rerun_scored_otherwise_scores_the_finished_runs_again_or_is_refused(tmp_path):
+    """Which held-out frames (folder, their files' names and sizes), ``eval_stride`` and ``protocol``
+    decide whether a finished run's scores are reused: otherwise its curve and final metrics are
+    scored again from its kept weights without training, or, where those are gone, the rerun is refused
+    before any work, saying what changed."""
+    import shutil
+
+    from weakrect.errors import InputError
+    from weakrect.train.evaluate import evaluate
+
+    s = replace(TINY, arms=("rectified",), extra={"runtime": {"keep_checkpoints": True}})
+    out = tmp_path / "o"
+    first = run_comparison(out, s)
+    (run,) = first["runs"]
+    assert first["heldout"]["folder"] == "heldout" and first["heldout"]["stride"] == 2
+    assert (first["heldout"]["num_frames"], first["heldout"]["num_scored"]) == (6, 3) and run["num_images"] == 3
+    assert run["heldout"] == first["heldout"] and first["settings"]["eval_stride"] == 2
+    folder = out / "runs" / "rectified-seed0"
+    stamp = (folder / "model.pt").stat().st_mtime_ns
+
+    def scores(frames: Path, stride: int) -> list[float]:
+        weights = [folder / "checkpoints" / "step_0000002.pt", folder / "model.pt"]
+        return [evaluate(w, frames, stride=stride, precision="fp32")["abs_rel"] for w in weights]
+
+    half = tmp_path / "half"
+    shutil.copytree(out / "heldout", half)
+    _drop_frames(half, ["frame-000002", "frame-000006"])
+    again = run_comparison(out, s, None, half)
+    (rescored,) = again["runs"]
+    assert again["heldout"]["folder"] == str(half.resolve()) and again["heldout"]["num_frames"] == 4
+    assert again["data"]["eval"] == str(half) and rescored["heldout"] == again["heldout"]
+    assert rescored["curve"] == {"step": [2, 4], "abs_rel": pytest.approx(scores(half, 2))}
+    assert rescored["metrics"]["abs_rel"] == pytest.approx(scores(half, 2)[1]) != run["metrics"]["abs_rel"]
+    assert rescored["seconds"] == run["seconds"] and (folder / "model.pt").stat().st_mtime_ns == stamp  # not trained
+    # --eval-stride too: every frame of it now
+    third = run_comparison(out, replace(s, eval_stride=1), None, half)
+    assert third["heldout"]["num_scored"] == 4 and third["runs"][0]["num_images"] == 4
+    assert third["runs"][0]["curve"]["abs_rel"] == pytest.approx(scores(half, 1))
+
+    # an experiment recorded before held-out identities were: its folder and stride decide
+    stored = json.loads((out / "results.json").read_text())
+    for record in [stored, *stored["runs"]]:
+        del record["heldout"]
+    (out / "results.json").write_text(json.dumps(stored))
+    (folder / "curve.json").write_text(json.dumps(json.loads((folder / "curve.json").read_text())["curve"]))
+    back = run_comparison(out, s)  # the rendered held-out frames at stride 2, as at first
+    assert back["runs"][0]["metrics"] == pytest.approx(run["metrics"]) and back["heldout"] == first["heldout"]
+    assert back["runs"][0]["curve"]["step"] == run["curve"]["step"]
+    assert back["runs"][0]["curve"]["abs_rel"] == pytest.approx(run["curve"]["abs_rel"])
+
+    # without the weights of a curve's step, a rerun scored otherwise is refused before any work
+    (folder / "checkpoints" / "step_0000002.pt").unlink()
+    before = (out / "results.json").read_text()
+    with pytest.raises(InputError, match=r"held-out frames heldout, now .*half; --eval-stride 2, now 1.*"):
+        run_comparison(out, replace(s, eval_stride=1), None, half)
+    with pytest.raises(InputError, match=r"--protocol 7scenes, now nyu.*rectified-seed0 \(steps 2\)"):
+        run_comparison(out, replace(s, protocol="nyu"), None, out / "heldout")
+    _drop_frames(out / "heldout", ["frame-000010"])  # the same folder, other frames
+    with pytest.raises(InputError, match=r"the frames of heldout changed \(6 then, 5 now"):
+        run_comparison(out, s, None, out / "heldout")
+    assert (out / "results.json").read_text() == before and (folder / "model.pt").stat().st_mtime_ns == stamp
+
+
+def _kitti_without_depth(frames: Path, root: Path) -> Path:
+    """The rendered walk as KITTI odometry ships a sequence: image_2/, calib.txt and poses.txt, no depth."""
+    import shutil
+
+    seq = root / "sequences" / "00"
+    (seq / "image_2").mkdir(parents=True)
+    colour = sorted(frames.glob("*.color.png"))
+    for i, f in enumerate(colour):
+        shutil.copy(f, seq / "image_2" / f"{i:06d}.png")
+    P = np.hstack([np.loadtxt(frames / "camera-intrinsics.txt"), np.zeros((3, 1))]).ravel()
+    (seq / "calib.txt").write_text("".join(f"P{i}: {' '.join(map(str, P))}\n" for i in range(4)))
+    poses = [np.loadtxt(str(f).replace(".color.png", ".pose.txt"))[:3].ravel() for f in colour]
+    np.savetxt(seq / "poses.txt", poses)
+    return root
+
+
+def test_frames_with_poses_but_no_depth_profile_their_matches(experiment, tmp_path, monkeypatch):
+    """KITTI odometry as shipped has poses but no depth, which ``weakrect stats`` needs for the ground
+    truth's flows: the experiment decides before any work to profile the frames' matches, and runs.
+    Its results.json records the rendered walk's settings as null (none was rendered); a rerun
+    reuses its runs."""
+    import weakrect.train.experiment as experiment_module
+
+    fixture, _ = experiment
+    kitti = _kitti_without_depth(fixture / "data" / "frames" / "room", tmp_path / "kitti")
+    order = []
+    for name in ("ground_truth_problem", "prepare_data"):
+        real = getattr(experiment_module, name, None)
+
+        def spy(*args, _real=real, _name=name, **kwargs):
+            order.append(_name)
+            return _real(*args, **kwargs)
+
+        monkeypatch.setattr(experiment_module, name, spy, raising=False)
+    s = replace(TINY, arms=("rectified",), steps=2)
+    results = run_comparison(tmp_path / "o", s, kitti, fixture / "heldout")
+    assert order == ["ground_truth_problem", "prepare_data"]
+    flows = results["flows"]
+    assert flows["source"] == "matches" and flows["num_pairs"] > 0 and flows["rot_flow_px"] > 0
+    assert "fewer than two frames with both pose and depth" in flows["note"]
+    assert results["runs"][0]["steps"] == 2
+    settings = results["settings"]
+    assert all(settings[k] is None for k in ("frames", "render_size", "rot_deg_per_frame", "walk", "heldout_frames"))
+    assert (settings["every"], settings["eval_stride"]) == (TINY.every, 2)
+    again = run_comparison(tmp_path / "o", s, kitti, fixture / "heldout")
+    assert again["runs"] == results["runs"] and again["flows"] == flows
+
+
+def test_the_flow_profile_is_skipped_with_a_note_where_stats_cannot_measure_it(tmp_path, monkeypatch, caplog):
+    import weakrect.train.experiment as experiment_module
+    from weakrect.errors import InputError
+    from weakrect.train.experiment import flow_profile
+
+    def unmatched(*args, **kwargs):
+        raise InputError("no pair of key frames could be matched")
+
+    monkeypatch.setattr(experiment_module, "_matched_stats", unmatched)
+    with caplog.at_level("WARNING", logger="weakrect"):
+        skipped = flow_profile(tmp_path, 5, without_truth="no depth")
+    assert skipped == {"source": None, "every": 5, "skipped": "no pair of key frames could be matched"}
+    assert "flow profile is skipped" in caplog.text
+    assert "does not exist" in flow_profile(tmp_path / "none", 5)["skipped"]  # stats' own refusal
+
+
+def test_experiment_takes_intrinsics_for_frames_without_them(tmp_path, monkeypatch):
+    """The missing-intrinsics message offers --intrinsics: experiment has it, passed to preprocess
+    (and to the sizing and the flow profile), for --frames only."""
+    from weakrect.errors import InputError
+
+    frames = _blank_sequence(tmp_path / "blank", (128, 96), frames=11)
+    (frames / "camera-intrinsics.txt").unlink()
+    for i in range(11):
+        (frames / f"frame-{i:06d}.depth.png").write_bytes((frames / f"frame-{i:06d}.color.png").read_bytes())
+    s = ExperimentSettings(threads=1)
+    with pytest.raises(InputError, match="pass --intrinsics"):
+        run_comparison(tmp_path / "a", s, frames, frames)
+    K = np.array([[100.0, 0, 64], [0, 100, 48], [0, 0, 1]])
+    with pytest.raises(InputError, match="no pair of .* was kept"):  # blank frames: discovered, preprocessed
+        run_comparison(tmp_path / "b", s, frames, frames, intrinsics=K)
+    manifest = json.loads((tmp_path / "b" / "data" / "rectified" / "manifest.json").read_text())
+    assert [seq["intrinsics"] for seq in manifest["sequences"]] == ["--intrinsics"]
+
+    seen = {}
+
+    def fake(out, settings, *args, **kwargs):
+        seen.update(kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("weakrect.train.experiment.run_comparison", fake)
+    runner = CliRunner()
+    args = ["experiment", str(tmp_path / "c"), "--frames", str(frames), "--eval", str(frames)]
+    runner.invoke(main, [*args, "--intrinsics", "100,100,64,48"])
+    np.testing.assert_array_equal(seen["intrinsics"], K)
+    alone = runner.invoke(main, ["experiment", str(tmp_path / "c"), "--intrinsics", "100,100,64,48"])
+    assert alone.exit_code == 2 and "--intrinsics applies to --frames" in alone.output
+    helped = runner.invoke(main, ["experiment", "--help"], terminal_width=200).output
+    assert "--intrinsics" in helped and "--eval-stride" in helped and "every n-th held-out frame" in helped
+
+
+def test_an_out_whose_datasets_came_from_other_frames_is_refused_without_offering_overwrite(tmp_path):
+    """experiment has no --overwrite: an OUT whose datasets were made from other --frames is refused in
+    its own words, before either dataset is made again."""
+    from weakrect.errors import InputError
+
+    a, b = (_blank_sequence(tmp_path / name, (128, 96), frames=11) for name in ("a", "b"))
+    for folder in (a, b):
+        for i in range(11):
+            (folder / f"frame-{i:06d}.depth.png").write_bytes((folder / f"frame-{i:06d}.color.png").read_bytes())
+    s = ExperimentSettings(threads=1)
+    with pytest.raises(InputError, match="no pair of"):
+        run_comparison(tmp_path / "out", s, a, a)  # both datasets made, with no pair
+    stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "out" / "data").glob("*/manifest.json")}
+    with pytest.raises(InputError, match="holds a dataset made from other frames .* use another OUT") as refused:
+        run_comparison(tmp_path / "out", s, b, b)
+    assert "--overwrite" not in str(refused.value)
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "out" / "data").glob("*/manifest.json")} == stamps
+    result = CliRunner().invoke(main, ["experiment", str(tmp_path / "out"), "--frames", str(b), "--eval", str(b)])
+    assert result.exit_code == 2 and "use another OUT" in result.output and "--overwrite" not in result.output
+
+
+def test_one_seed_has_no_spread_between_seeds(experiment, tmp_path, monkeypatch):
+    """With one seed the gap between raw and rectified cannot be weighed against a spread between
+    seeds: both are null (and the command says so); with two they are measured."""
+    from weakrect.train.experiment import summarise
+
+    _, results = experiment
+    verdict = results["summary"]["verdict"]
+    assert verdict["seed_spread_abs_rel"] is None and verdict["gap_exceeds_spread"] is None
+    assert verdict["gap_abs_rel"] is not None
+    two = []
+    for r in results["runs"]:
+        for seed, delta in ((0, 0.0), (1, 0.01)):
+            two.append({**r, "seed": seed, "metrics": {**r["metrics"], "abs_rel": r["metrics"]["abs_rel"] + delta}})
+    measured = summarise(two)["verdict"]
+    assert measured["seed_spread_abs_rel"] == pytest.approx(0.01)
+    assert measured["gap_exceeds_spread"] == (measured["gap_abs_rel"] > 0.01)
+    monkeypatch.setattr("weakrect.train.experiment.run_comparison", lambda *args, **kwargs: results)
+    shown = CliRunner().invoke(main, ["experiment", str(tmp_path / "out")], terminal_width=200).output
+    assert "gap_exceeds_spread: n/a (one seed: no spread between seeds)" in shown
+    assert "held-out: 3 of the 6 frames of heldout scored (--eval-stride 2, --protocol 7scenes)" in shown
+
+
+def test_an_interruption_before_any_finished_run_does_not_claim_a_results_file(tmp_path, monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("weakrect.train.experiment.run_comparison", interrupted)
+    out = tmp_path / "out"
+    early = CliRunner().invoke(main, ["experiment", str(out)])
+    assert early.exit_code == 130 and "No run has finished yet" in early.output
+    assert "Finished runs are kept" not in early.output
+    out.mkdir()
+    (out / "results.json").write_text("{}")
+    later = CliRunner().invoke(main, ["experiment", str(out)])
+    assert later.exit_code == 130 and f"Finished runs are kept in {out}/results.json" in later.output
+
+
+def test_a_resumed_runs_curve_keeps_to_the_schedule(experiment, tmp_path):
+    """An interruption saves a checkpoint off the --eval-every schedule; it is not a curve point, and
+    the resumed run scores the steps it would have scored uninterrupted."""
+    import signal
+
+    from weakrect.train.experiment import run_one
+
+    fixture, _ = experiment
+    data = {"rectified": fixture / "data" / "rectified", "eval": fixture / "heldout"}
+
+    def interrupt_at_3(event, **info):
+        if event == "step" and info["step"] == 3:
+            signal.raise_signal(signal.SIGINT)  # as Ctrl-C: the step finishes, a checkpoint is saved
+
+    with pytest.raises(KeyboardInterrupt):
+        run_one(tmp_path, "rectified", 0, data, TINY, interrupt_at_3)
+    folder = tmp_path / "runs" / "rectified-seed0"
+    assert load_checkpoint(folder / "checkpoints" / "last.pt")["step"] == 3
+    stored = json.loads((folder / "curve.json").read_text())
+    assert [c["step"] for c in (stored["curve"] if isinstance(stored, dict) else stored)] == [2]
+    resumed = run_one(tmp_path, "rectified", 0, data, TINY, None)
+    assert resumed["steps"] == 4 and resumed["curve"]["step"] == [2, 4]

@@ -183,7 +183,13 @@ def print_train_summary(result: Any) -> None:
     "rotation gain per camera axis and translation agreement against the pairs' estimated poses.",
 )
 def eval_command(run_or_checkpoint: str, frames: str, out: str | None, **options: Any) -> None:
-    """Depth accuracy (median-scaled, as SC-Depth) of a run on FRAMES with ground-truth depth."""
+    """Depth accuracy (median-scaled, as SC-Depth) of a run on FRAMES with ground-truth depth.
+
+    \b
+    FRAMES: a 7-Scenes sequence (*.color.jpg beside *.depth.png), color/ (or a KITTI
+    sequence's image_2/) beside depth/ (16-bit PNGs, or .npy in metres, matched by
+    file stem), or color/ beside one depth.npy (SC-SfMLearner's NYUv2 test).
+    """
     from ..train.evaluate import METRICS, evaluate
 
     pairs = list(options.pop("pairs")) or None
@@ -264,7 +270,9 @@ def _ints(value: str) -> tuple[int, ...]:
         **dict.fromkeys(
             (
                 "frames_root",
+                "intrinsics",
                 "eval_frames",
+                "eval_stride",
                 "protocol",
                 "walk",
                 "scene",
@@ -314,11 +322,26 @@ def _ints(value: str) -> tuple[int, ...]:
     help="Your own raw sequences (with intrinsics) instead of the rendered room; needs --eval.",
 )
 @click.option(
+    "--intrinsics",
+    default=None,
+    metavar="fx,fy,cx,cy|FILE",
+    help="K of every --frames sequence, as preprocess --intrinsics (default: each sequence's cam.txt / "
+    "camera-intrinsics.txt / calib.txt).",
+)
+@click.option(
     "--eval",
     "eval_frames",
     type=_DIR,
     default=None,
     help="Held-out frames with depth (7-Scenes layout, color/ + depth/, or color/ + depth.npy) to score on.",
+)
+@click.option(
+    "--eval-stride",
+    type=click.IntRange(min=1),
+    default=2,
+    show_default=True,
+    help="Score every n-th held-out frame (1: all of them, as weakrect eval does; the README's figures are at 2). "
+    "Recorded in results.json; a rerun with another one scores the finished runs again or is refused.",
 )
 @click.option(
     "--protocol",
@@ -389,6 +412,9 @@ def experiment_command(
     a raw and a rectified dataset of the same pairs, trains every arm with every seed, and writes
     OUT/results.json and OUT/results.png. Run it again to continue after an interruption.
     """
+    from pathlib import Path
+
+    from ..io.intrinsics import parse_intrinsics_option
     from ..train.experiment import ExperimentSettings, run_comparison
 
     if (frames_root is None) != (eval_frames is None):
@@ -398,11 +424,14 @@ def experiment_command(
             if ctx.get_parameter_source(key) is not click.core.ParameterSource.DEFAULT:
                 flag = "--" + key.replace("_", "-")
                 raise click.UsageError(f"{flag} sets the rendered walk; it does not apply to --frames")
+    intrinsics = options.pop("intrinsics")
+    if intrinsics is not None and frames_root is None:
+        raise click.UsageError("--intrinsics applies to --frames; the rendered walk has its own")
+    K = parse_intrinsics_option(intrinsics) if intrinsics is not None else None
     extra = parse_overrides(options.pop("set_values"), TrainConfig)
     settings = ExperimentSettings(
         arms=tuple(a.strip() for a in arms.split(",")), seeds=_ints(seeds), extra=extra, **options
     )
-    ctx.meta["interrupt_hint"] = f"Finished runs are kept in {out}/results.json; run the same command to continue."
     t0 = time.monotonic()
 
     def on_run(i: int, n: int, arm: str, seed: int) -> None:
@@ -412,7 +441,18 @@ def experiment_command(
 
     bar = TrainProgress()
     try:
-        results = run_comparison(out, settings, frames_root, eval_frames, progress=bar, on_run=on_run)
+        results = run_comparison(out, settings, frames_root, eval_frames, progress=bar, on_run=on_run, intrinsics=K)
+    except KeyboardInterrupt:
+        # results.json is written once the first run has finished
+        kept = (
+            f"Finished runs are kept in {out}/results.json"
+            if (Path(out) / "results.json").is_file()
+            else f"No run has finished yet (nothing in {out}/results.json)"
+        )
+        ctx.meta["interrupt_hint"] = (
+            f"{kept}; an interrupted run resumes from its last checkpoint. Run the same command to continue."
+        )
+        raise
     finally:
         bar.close()
     summary = results["summary"]
@@ -428,7 +468,13 @@ def experiment_command(
     ui.add_row(t, ["constant", f"{const['abs_rel']:.4f}", "", f"{const['a1']:.3f}", *blanks], style="dim")
     ui.print_table(t)
     for key, value in summary["verdict"].items():
-        ui.echo(f"{key}: {value}")
+        ui.echo(f"{key}: {'n/a (one seed: no spread between seeds)' if value is None else value}")
+    heldout = results.get("heldout") or {}
+    if heldout.get("num_frames") is not None:
+        ui.echo(
+            f"held-out: {heldout['num_scored']} of the {heldout['num_frames']} frames of {heldout['folder']} scored "
+            f"(--eval-stride {heldout['stride']}, --protocol {heldout['protocol']})"
+        )
     ui.echo("depth corr: held-out disparity against the truth's (1 right, 0 flat, negative: near things put far)")
     ui.echo("t agree: share of training pairs whose translation the pose network points within 90 deg of the pair's")
     if summary.get("pairs_concentration") is not None:
@@ -449,6 +495,10 @@ def experiment_command(
             style="yellow",
         )
     flows = results.get("flows") or {}
+    if flows.get("skipped"):
+        ui.echo(f"the training frames' flow profile was skipped: {flows['skipped']}", style="yellow")
+    elif flows.get("note"):
+        ui.echo(f"the training frames' flow profile is {flows['note']}")
     if flows.get("rotation_over_parallax") is not None:
         ui.echo(
             f"the training frames' pairs ({flows['every']} frames apart, {flows['source']}): rotational flow "

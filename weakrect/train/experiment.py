@@ -29,11 +29,19 @@ how much of the rotation the pose network reproduces, and the share of pairs who
 points the right way), which tells whether a network learned the geometry or another explanation.
 Writes ``OUT/results.json`` after every finished run (a rerun skips finished runs and resumes an interrupted one) and
 ``OUT/results.png``: held-out AbsRel over steps per arm, and the final table.
+
+What the held-out scores depend on besides the weights (the frames, by folder and their files'
+names and sizes, ``eval_stride`` and ``protocol``: ``heldout_identity``) is recorded with every run
+and its curve; a rerun that would score otherwise scores the finished runs again, their curves
+included, where the weights of every curve step are kept (``--set runtime.keep_checkpoints=true``),
+and is refused before any work where they are not (InputError naming what changed).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import math
 import shutil
 import time
@@ -53,7 +61,9 @@ from ..preprocess.rectify import aspect_distortion, width_at_aspect
 from .config import ARN_RECIPE, PAIR_RECIPE, resolve_train_config
 from .evaluate import METRICS, evaluate, find_frames, motion_agreement
 from .protocols import PROTOCOLS
-from .trainer import MODEL, train
+from .trainer import CHECKPOINT_DIR, MODEL, load_checkpoint, train
+
+log = logging.getLogger("weakrect")
 
 ARMS = {  # name: (dataset, recipe)
     "raw": ("raw", PAIR_RECIPE),
@@ -84,7 +94,8 @@ class ExperimentSettings:
     width: int | None = None
     height: int | None = None
     eval_every: int = 50  # steps between held-out evaluations (the curves)
-    eval_stride: int = 2  # every n-th held-out frame
+    # every n-th held-out frame is scored (--eval-stride; 2: the README's figures were measured so)
+    eval_stride: int = 2
     # the rendered walk: a handheld camera at 30 Hz turns more than it moves, as NYUv2's does (key
     # frames 5 apart: 1.75 deg and 5 cm; at 0.5 deg a frame 400 steps did not learn depth at all)
     frames: int = 160
@@ -123,8 +134,10 @@ class ExperimentSettings:
             raise ConfigError("the rendered walk needs a rotation per frame >= 0 deg and a translation > 0 m")
         if self.every < 1 or self.k < 1:
             raise ConfigError("the experiment needs every >= 1 and k >= 1")
-        if not self.seeds or self.steps < 1 or self.eval_every < 1:
-            raise ConfigError("the experiment needs at least one seed, --steps >= 1 and --eval-every >= 1")
+        if not self.seeds or self.steps < 1 or self.eval_every < 1 or self.eval_stride < 1:
+            raise ConfigError(
+                "the experiment needs at least one seed, --steps >= 1, --eval-every >= 1 and --eval-stride >= 1"
+            )
         if (self.width is None) != (self.height is None) or min(self.width or 32, self.height or 32) < 32:
             raise ConfigError("give both --width and --height (each at least 32 px), or neither")
 
@@ -174,15 +187,18 @@ def training_size(frame_sizes: dict[str, tuple[int, int]], s: ExperimentSettings
     return target
 
 
-def frame_sizes(frames: str | Path | None, s: ExperimentSettings) -> dict[str, tuple[int, int]]:
+def frame_sizes(
+    frames: str | Path | None, s: ExperimentSettings, intrinsics: np.ndarray | None = None
+) -> dict[str, tuple[int, int]]:
     """Each trained-on sequence's frame size: the rendered walk's, or read from the headers of
-    ``frames`` (a user's sequences, validated as ``preprocess`` does: InputError when bad)."""
+    ``frames`` (a user's sequences, validated as ``preprocess`` does, with ``intrinsics`` for every
+    sequence when given, as its ``--intrinsics``: InputError when bad)."""
     if frames is None:
         return {name: tuple(s.render_size) for name in WALKS[s.walk]}
     from ..io.sequences import discover_sequences
     from ..preprocess.driver import plan_sequences
 
-    plans = plan_sequences(discover_sequences(frames), s.every)
+    plans = plan_sequences(discover_sequences(frames, intrinsics), s.every)
     return {p.sequence.name: tuple(p.image_size) for p in plans if p.image_size is not None}
 
 
@@ -238,9 +254,15 @@ def _render_walk(folder: Path, walk: np.ndarray, s: ExperimentSettings, every: i
 
 
 def prepare_data(
-    out: Path, s: ExperimentSettings, frames: str | Path | None = None, eval_frames: str | Path | None = None
+    out: Path,
+    s: ExperimentSettings,
+    frames: str | Path | None = None,
+    eval_frames: str | Path | None = None,
+    intrinsics: np.ndarray | None = None,
 ) -> dict[str, Path]:
-    """The raw sequences, the held-out frames, and the raw and rectified datasets of the same pairs."""
+    """The raw sequences, the held-out frames, and the raw and rectified datasets of the same pairs
+    (``intrinsics``: K of every sequence of ``frames``, as ``preprocess --intrinsics``). An OUT whose
+    datasets were made from other frames or settings is refused before either is made."""
     data = out / "data"
     suffix = ""
     if frames is None:
@@ -257,9 +279,12 @@ def prepare_data(
         eval_frames = out / "heldout"
         _render_walk(eval_frames, synthetic.handheld_trajectory(2 * s.heldout_frames, seed=7), s, every=2)
     paths = {"frames": Path(frames), "eval": Path(eval_frames)}
-    for name, rectify in (("rectified", True), ("raw", False)):
+    configs = {name: _preprocess_config(s, rectify) for name, rectify in (("rectified", True), ("raw", False))}
+    for name in configs:
         paths[name] = data / f"{name}{suffix}"
-        manifest = preprocess(frames, paths[name], _preprocess_config(s, rectify))
+    _refuse_other_datasets(out, paths, frames, configs, s, intrinsics)
+    for name, config in configs.items():
+        manifest = preprocess(frames, paths[name], config, intrinsics=intrinsics)
         if manifest["num_pairs"] == 0:
             totals = manifest["totals"]
             why = ", ".join(f"{n} {reason}" for reason, n in totals["rejected"].items() if n)
@@ -270,19 +295,82 @@ def prepare_data(
     return paths
 
 
-def flow_profile(frames: str | Path, every: int) -> dict[str, Any]:
+def _refuse_other_datasets(
+    out: Path,
+    paths: dict[str, Path],
+    frames: str | Path,
+    configs: dict[str, PreprocessConfig],
+    s: ExperimentSettings,
+    intrinsics: np.ndarray | None,
+) -> None:
+    """InputError when OUT's datasets were made from other frames or preprocessing settings than
+    ``preprocess`` would make them from now (its fingerprint differs): ``preprocess`` would refuse them
+    and offer its ``--overwrite``, which the experiment has not, since OUT's runs were trained on them."""
+    from ..config import fingerprint
+    from ..dataset.manifest import MANIFEST
+    from ..io.sequences import discover_sequences
+    from ..preprocess.driver import _identity, plan_sequences
+    from ..preprocess.output import RUN_FILE
+
+    existing = {
+        n: p for n, p in paths.items() if n in configs and ((p / RUN_FILE).is_file() or (p / MANIFEST).is_file())
+    }
+    if not existing:
+        return
+    plans = plan_sequences(discover_sequences(frames, intrinsics), s.every)
+    for name, path in existing.items():
+        run_file = path / RUN_FILE
+        previous = json.loads(run_file.read_text()).get("fingerprint") if run_file.is_file() else None
+        if previous != fingerprint(_identity(plans, configs[name])):
+            raise InputError(
+                f"{path} holds a dataset made from other frames or settings (--frames, their files, --intrinsics, "
+                f"--every, --k, --width / --height, or another weakrect version) than this experiment's, and the "
+                f"runs in {out / 'runs'} were trained on it; use another OUT for this experiment (or delete {out} "
+                "to start it again there)"
+            )
+
+
+def ground_truth_problem(frames: str | Path, intrinsics: np.ndarray | None = None) -> str | None:
+    """Why ``weakrect stats`` cannot read the ground truth of ``frames`` (a folder with poses but without
+    depth, as KITTI odometry ships: no flow profile from the ground truth), or None where it can or
+    where there is none (it measures the matches then)."""
+    from ..io.groundtruth import find_gt_sequences
+
+    folder = Path(frames)
+    try:
+        find_gt_sequences(folder, None, intrinsics) if folder.is_dir() else None
+    except InputError as exc:
+        return str(exc)
+    return None
+
+
+def flow_profile(
+    frames: str | Path, every: int, intrinsics: np.ndarray | None = None, without_truth: str | None = None
+) -> dict[str, Any]:
     """How the trained-on frames move (``weakrect stats`` on key frames ``every`` apart: their ground
     truth where they have it, else their matches): the pairs' mean rotational and translational flow
     and depth parallax (the translational flow no single depth explains), in source pixels, and
     ``rotation_over_parallax``, the rotational flow the raw arm's pose network must account for
     against the flow its depth network learns from (README, "How much the walk turns": it does not
     decide alone whether the raw arm learns depth; in the cluttered room at 5.2 its depth stayed
-    inverted)."""
+    inverted).
+
+    ``without_truth`` (``ground_truth_problem``'s answer): the frames have ground truth that cannot be
+    read (poses without depth), so their matches are measured, and ``note`` says why. The profile is
+    informational: where stats cannot measure it, it is skipped with a logged warning, and ``skipped``
+    says why (never an error of the experiment)."""
     from ..stats import compute_stats
 
-    st = compute_stats(frames, every=every)
+    try:
+        if without_truth is None:
+            st = compute_stats(frames, every=every, intrinsics=intrinsics)
+        else:
+            st = _matched_stats(Path(frames), every, intrinsics)
+    except InputError as exc:
+        log.warning("the training frames' flow profile is skipped: %s", exc)
+        return {"source": None, "every": every, "skipped": str(exc)}
     rot, trans, parallax = (st[f"{k}_px_mean"] for k in ("rot_flow", "trans_flow", "depth_parallax"))
-    return {
+    profile = {
         "source": st["source"],
         "every": every,
         "num_pairs": st["num_pairs"],
@@ -291,6 +379,90 @@ def flow_profile(frames: str | Path, every: int) -> dict[str, Any]:
         "depth_parallax_px": parallax,
         "rotation_over_parallax": rot / parallax if rot is not None and parallax else None,
     }
+    if without_truth is not None:
+        profile["note"] = f"measured on the matches: the frames' ground truth cannot be read ({without_truth})"
+    return profile
+
+
+def _matched_stats(frames: Path, every: int, intrinsics: np.ndarray | None) -> dict[str, Any]:
+    """What ``weakrect stats`` measures on raw sequences without ground truth (adjacent key frames,
+    matched), for frames whose ground truth it cannot read."""
+    from ..stats.measure import raw_match_pairs
+    from ..stats.pairs import PairStats
+    from ..stats.summary import summarise
+
+    pairs = [p for p in raw_match_pairs(frames, every, 0, 0, intrinsics) if isinstance(p, PairStats)]
+    if not pairs:
+        raise InputError(f"{frames}: no pair of key frames could be matched")
+    return {"source": "matches", **summarise(pairs)}
+
+
+def heldout_identity(folder: str | Path, s: ExperimentSettings, out: Path | None = None) -> dict[str, Any]:
+    """What a held-out score depends on besides the weights: the frames (their ``folder``, relative to
+    ``out`` when inside it, and ``files``, a hash of their colour and depth files' names and sizes),
+    ``stride`` (``s.eval_stride``: every n-th of ``num_frames`` is scored, ``num_scored``) and
+    ``protocol``. A folder without frames yet (the held-out walk before it is rendered) has no ``files``."""
+    from ..io.depth import StackedDepth
+
+    path = Path(folder).resolve()
+    shown = str(path)
+    if out is not None and path.is_relative_to(Path(out).resolve()):
+        shown = str(path.relative_to(Path(out).resolve()))
+    identity: dict[str, Any] = {"folder": shown, "stride": s.eval_stride, "protocol": s.protocol}
+    try:
+        frames = find_frames(path)
+    except InputError:
+        return identity
+    digest = hashlib.sha256()
+    for frame in frames:
+        for file in (frame.color, frame.depth):
+            index = file.index if isinstance(file, StackedDepth) else ""
+            file = file.path if isinstance(file, StackedDepth) else file
+            digest.update(f"{file.relative_to(path)}\t{index}\t{file.stat().st_size}\n".encode())
+    return {
+        **identity,
+        "num_frames": len(frames),
+        "num_scored": len(frames[:: s.eval_stride]),
+        "files": digest.hexdigest()[:16],
+    }
+
+
+def _legacy_identity(previous: dict[str, Any]) -> dict[str, Any] | None:
+    """The held-out identity of an experiment recorded before identities were: its folder as given,
+    its stride and protocol (the files unknown)."""
+    if not previous.get("data", {}).get("eval"):
+        return None
+    settings = previous.get("settings", {})
+    return {
+        "folder": str(Path(previous["data"]["eval"]).resolve()),
+        "stride": settings.get("eval_stride", 2),
+        "protocol": settings.get("protocol", "7scenes"),
+    }
+
+
+def heldout_changes(old: dict[str, Any] | None, new: dict[str, Any], out: Path) -> list[str]:
+    """What differs between the held-out identities ``old`` (what a run was scored on; None: unknown,
+    taken as unchanged) and ``new``, in words; only what both record is compared."""
+    if old is None:
+        return []
+
+    def where(identity: dict[str, Any]) -> Path:
+        folder = Path(identity["folder"])
+        return folder if folder.is_absolute() else (out / folder).resolve()
+
+    changes = []
+    if where(old) != where(new):
+        changes.append(f"held-out frames {old['folder']}, now {new['folder']}")
+    elif old.get("files") and new.get("files") and old["files"] != new["files"]:
+        changes.append(
+            f"the frames of {new['folder']} changed ({old.get('num_frames')} then, {new.get('num_frames')} now; "
+            "their names or sizes differ)"
+        )
+    if old.get("stride", new["stride"]) != new["stride"]:
+        changes.append(f"--eval-stride {old['stride']}, now {new['stride']}")
+    if old.get("protocol", new["protocol"]) != new["protocol"]:
+        changes.append(f"--protocol {old['protocol']}, now {new['protocol']}")
+    return changes
 
 
 def _curve(values: list[dict[str, float]]) -> dict[str, list[float]]:
@@ -301,10 +473,83 @@ def _run_dir(out: Path, arm: str, seed: int) -> Path:
     return out / "runs" / f"{arm}-seed{seed}"
 
 
+CURVE = "curve.json"  # in a run folder: the held-out scores of its checkpoints and what they were scored on
+
+
+def _read_curve(run: Path) -> tuple[list[dict[str, float]], dict[str, Any] | None]:
+    """A run folder's curve points and their held-out identity (None: recorded before identities were)."""
+    if not (run / CURVE).is_file():
+        return [], None
+    stored = json.loads((run / CURVE).read_text())
+    if isinstance(stored, list):
+        return stored, None
+    return stored["curve"], stored["heldout"]
+
+
+def _write_curve(run: Path, curve: list[dict[str, float]], heldout: dict[str, Any]) -> None:
+    atomic.write_json(run / CURVE, {"heldout": heldout, "curve": sorted(curve, key=lambda c: c["step"])})
+
+
+def _step_weights(run: Path, steps: Sequence[int]) -> tuple[dict[int, Path], list[int]]:
+    """The weights a run had at each of ``steps``: its kept checkpoints (``runtime.keep_checkpoints``)
+    and its ``model.pt`` for the step it holds; and the steps whose weights are gone."""
+    found: dict[int, Path] = {}
+    model_step = None
+    for step in steps:
+        kept = run / CHECKPOINT_DIR / f"step_{step:07d}.pt"  # as the trainer names them
+        if kept.is_file():
+            found[step] = kept
+            continue
+        if model_step is None and (run / MODEL).is_file():
+            model_step = int(load_checkpoint(run / MODEL)["step"])
+        if step == model_step:
+            found[step] = run / MODEL
+    return found, [step for step in steps if step not in found]
+
+
+def _score(model: Any, data: dict[str, Path], s: ExperimentSettings) -> dict[str, Any]:
+    return evaluate(model, data["eval"], protocol=s.protocol, stride=s.eval_stride, precision="fp32")
+
+
+def _rescored_curve(
+    run: Path, curve: list[dict[str, float]], data: dict[str, Path], s: ExperimentSettings
+) -> tuple[list[dict[str, float]], dict[int, dict[str, Any]]]:
+    """``curve`` scored again on ``data["eval"]`` from the weights of each of its steps, and the scores
+    by step; InputError where some step's weights are gone (``run_comparison`` checks that first)."""
+    weights, gone = _step_weights(run, [c["step"] for c in curve])
+    if gone:
+        raise InputError(
+            f"{run}: the weights of steps {', '.join(map(str, gone))} are not kept; cannot score them again"
+        )
+    scores = {step: _score(path, data, s) for step, path in weights.items()}
+    return [{"step": step, "abs_rel": scores[step]["abs_rel"]} for step in sorted(scores)], scores
+
+
+def _scores_of(scores: dict[str, Any]) -> dict[str, Any]:
+    """What a run records of its final held-out evaluation."""
+    return {
+        "metrics": {k: scores[k] for k in METRICS},
+        "num_images": scores["num_images"],
+        "disparity_corr": scores.get("disparity_corr"),
+        "constant_depth": {k: scores["constant_depth"][k] for k in METRICS},
+    }
+
+
 def run_one(
-    out: Path, arm: str, seed: int, data: dict[str, Path], s: ExperimentSettings, progress: Callable[..., None] | None
+    out: Path,
+    arm: str,
+    seed: int,
+    data: dict[str, Path],
+    s: ExperimentSettings,
+    progress: Callable[..., None] | None,
+    heldout: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Train and score one arm with one seed (resumed when an earlier attempt was interrupted)."""
+    """Train and score one arm with one seed (resumed when an earlier attempt was interrupted).
+
+    ``heldout``: the held-out identity of ``data["eval"]`` under ``s`` (``heldout_identity``, computed
+    when not given); a resumed run's curve points scored otherwise are scored again first, from their
+    kept weights (InputError where they are gone)."""
+    heldout = heldout or heldout_identity(data["eval"], s, out)
     run = _run_dir(out, arm, seed)
     dataset, recipe = ARMS[arm]
     resume = (run / "checkpoints" / "last.pt").is_file()
@@ -326,27 +571,27 @@ def run_one(
     cfg = resolve_train_config(
         recipe, {"datasets": [str(data[dataset])], "out": str(run), "resume": resume}, overrides, s.extra
     )
-    curve: list[dict[str, float]] = []
-    if (run / "curve.json").is_file():
-        curve = json.loads((run / "curve.json").read_text())
-
+    curve, scored_on = _read_curve(run)
     scored: dict[int, dict[str, Any]] = {}  # step -> scores of the weights saved at that step
-
-    def score(model: Any) -> dict[str, Any]:
-        return evaluate(model, data["eval"], protocol=s.protocol, stride=s.eval_stride, precision="fp32")
+    if curve and heldout_changes(scored_on, heldout, out):
+        curve, scored = _rescored_curve(run, curve, data, s)
+        _write_curve(run, curve, heldout)
 
     def on_progress(event: str, **info: Any) -> None:
         if progress is not None:
             progress(event, **info)
-        if event == "checkpoint" and not any(c["step"] == info["step"] for c in curve):
-            scored[info["step"]] = score(info["model"])
-            curve.append({"step": info["step"], "abs_rel": scored[info["step"]]["abs_rel"]})
-            atomic.write_json(run / "curve.json", curve)
+        step = info.get("step")
+        # the curve's steps: every eval_every-th and the last; not the checkpoint an interruption saves
+        on_schedule = step is not None and (step % s.eval_every == 0 or step == s.steps)
+        if event == "checkpoint" and on_schedule and not any(c["step"] == step for c in curve):
+            scored[step] = _score(info["model"], data, s)
+            curve.append({"step": step, "abs_rel": scored[step]["abs_rel"]})
+            _write_curve(run, curve, heldout)
 
     t0 = time.perf_counter()
     result = train(cfg, progress=on_progress)
     # the final save was scored as a checkpoint, unless a resumed run had scored it before
-    scores = scored.get(result.step) or score(run / MODEL)
+    scores = scored.get(result.step) or _score(run / MODEL, data, s)
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     train_rows = [r for r in rows if r.get("split") == "train"]
     config = json.loads((run / "config.json").read_text())
@@ -361,14 +606,49 @@ def run_one(
         "precision": config["precision"],
         "initialised_from": config["initialised_from"],
         "final_loss": float(np.mean([r["loss"] for r in train_rows[-5:]])),
-        "metrics": {k: scores[k] for k in METRICS},
-        "disparity_corr": scores.get("disparity_corr"),
-        "constant_depth": {k: scores["constant_depth"][k] for k in METRICS},
+        **_scores_of(scores),
         # the networks' motion on their own training pairs against the pairs' estimated poses
         "motion": motion_agreement(run / MODEL, str(data[dataset])),
         "curve": _curve(sorted(curve, key=lambda c: c["step"])),
+        "heldout": heldout,  # what the metrics and the curve were scored on
         "loss_curve": {"step": [r["step"] for r in train_rows], "loss": [r["loss"] for r in train_rows]},
     }
+
+
+def _rescore(out: Path, run: dict[str, Any], data: dict[str, Path], s: ExperimentSettings, heldout: dict[str, Any]):
+    """A finished run scored again on ``data["eval"]`` under ``s`` (its curve from its kept weights,
+    its final metrics from its model), without training; the run's record, updated."""
+    folder = _run_dir(out, run["arm"], run["seed"])
+    points = [{"step": st, "abs_rel": v} for st, v in zip(run["curve"]["step"], run["curve"]["abs_rel"])]
+    curve, scores = _rescored_curve(folder, points, data, s)
+    final = scores.get(run["steps"]) or _score(folder / MODEL, data, s)
+    _write_curve(folder, curve, heldout)
+    return {**run, **_scores_of(final), "curve": _curve(curve), "heldout": heldout}
+
+
+def _refuse_unrescorable(out: Path, runs: dict[tuple[str, int], list[int]], scored_on, heldout) -> None:
+    """InputError, before any work, where runs scored otherwise than ``heldout`` (``scored_on``: by run)
+    cannot be scored again: the weights of some of their curve's steps (``runs``) are not kept."""
+    stale = {}
+    for key, steps in runs.items():
+        changes = heldout_changes(scored_on[key], heldout, out)
+        if changes:
+            gone = _step_weights(_run_dir(out, *key), steps)[1]
+            if gone:
+                stale[key] = (changes, gone)
+    if not stale:
+        return
+    changes = list(dict.fromkeys(c for cs, _ in stale.values() for c in cs))
+    listed = ", ".join(
+        f"{arm}-seed{seed} (steps {', '.join(map(str, gone))})" for (arm, seed), (_, gone) in stale.items()
+    )
+    raise InputError(
+        f"the runs in {out / 'runs'} were scored otherwise than this experiment would score them "
+        f"({'; '.join(changes)}), and their curves cannot be scored again: the weights of {listed} were not "
+        "kept (--set runtime.keep_checkpoints=true keeps them, in a new experiment). Run it with the earlier "
+        f"held-out settings, or use another OUT; `weakrect eval {out / 'runs'}/ARM-seedN FRAMES --protocol P "
+        "--stride N` scores one run's final model on other frames"
+    )
 
 
 def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -408,12 +688,16 @@ def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         wins = [
             r["metrics"]["abs_rel"] < paired[r["seed"]] for r in runs if r["arm"] == "rectified" and r["seed"] in paired
         ]
-        spread = max(raw["max"] - raw["min"], rect["max"] - rect["min"])
+        # the spread between seeds, of the arms with more than one (one seed has none: null)
+        ranges = [
+            a["abs_rel"]["max"] - a["abs_rel"]["min"] for a in (arms["raw"], arms["rectified"]) if len(a["seeds"]) > 1
+        ]
+        spread = max(ranges) if ranges else None
         verdict = {
             "rectified_beats_raw_every_seed": bool(wins) and all(wins),
             "gap_abs_rel": raw["mean"] - rect["mean"],
             "seed_spread_abs_rel": spread,
-            "gap_exceeds_spread": raw["mean"] - rect["mean"] > spread,
+            "gap_exceeds_spread": None if spread is None else raw["mean"] - rect["mean"] > spread,
         }
     verdict["every_arm_beats_constant"] = bool(arms) and all(
         a["abs_rel"]["max"] < constant.get("abs_rel", math.inf) for a in arms.values()
@@ -496,6 +780,20 @@ def _motion_is_current(motion: dict[str, Any]) -> bool:
     return "yaw_sideways_agreement" in motion.get("pairs", {}) and {"concentration", "reversal"} <= set(translation)
 
 
+# the settings of the rendered walk, which a user's own --frames do not use (recorded as null)
+RENDERED_ONLY = ("frames", "render_size", "rot_deg_per_frame", "trans_m_per_frame", "walk", "scene", "heldout_frames")
+# how the held-out frames are scored: part of the held-out identity, not of what was trained
+SCORING = ("protocol", "eval_stride")
+
+
+def recorded_settings(s: ExperimentSettings, frames: str | Path | None) -> dict[str, Any]:
+    """``s`` as ``results.json`` records it: with a user's ``frames``, the rendered walk's settings null."""
+    values = json.loads(json.dumps(asdict(s)))
+    if frames is not None:
+        values.update(dict.fromkeys(RENDERED_ONLY))
+    return values
+
+
 def run_comparison(
     out: str | Path,
     settings: ExperimentSettings | None = None,
@@ -503,6 +801,7 @@ def run_comparison(
     eval_frames: str | Path | None = None,
     progress: Callable[..., None] | None = None,
     on_run: Callable[[int, int, str, int], None] | None = None,
+    intrinsics: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """The whole comparison (module docstring); returns what ``OUT/results.json`` holds.
 
@@ -511,50 +810,91 @@ def run_comparison(
     ``OUT/results.json`` (those of any earlier experiment in OUT with the same training settings), so an
     interrupted experiment continues where it stopped and another arm or seed adds to it. ``runs``
     and the summary hold this call's arms and seeds; ``other_runs`` keeps the finished runs of the
-    others, so that a call with fewer arms or seeds forgets none.
+    others, so that a call with fewer arms or seeds forgets none. ``heldout`` (and each run's) is what
+    the scores were made on (``heldout_identity``); runs of this call scored otherwise are scored
+    again, or the call is refused before any work where their curves cannot be (module docstring).
+    ``intrinsics``: K of every sequence of ``frames`` (as ``preprocess --intrinsics``).
     """
     s = settings or ExperimentSettings()
     s.validate()
     if eval_frames is None and s.protocol != "7scenes":
         raise ConfigError("--protocol scores --eval frames; the rendered held-out walk's depth is read as 7scenes'")
+    if intrinsics is not None and frames is None:
+        raise ConfigError("--intrinsics applies to --frames; the rendered walk has its own")
     if eval_frames is not None:
         find_frames(eval_frames)  # InputError now, not after the datasets and 50 steps of training
-    width, height = training_size(frame_sizes(frames, s), s)
+    width, height = training_size(frame_sizes(frames, s, intrinsics), s)
     s = replace(s, width=width, height=height)  # recorded so: a rerun compares the size it trained at
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    data = prepare_data(out, s, frames, eval_frames)
     previous = json.loads((out / "results.json").read_text()) if (out / "results.json").is_file() else {}
 
-    # runs made with the same settings are kept, whatever arms and seeds that experiment had
+    # runs made with the same settings are kept, whatever arms and seeds that experiment had, and
+    # however they were scored (the held-out identity decides that)
     def training_settings(values: dict[str, Any]) -> dict[str, Any]:
-        # recorded before there was a choice of scene or protocol
-        values = {"scene": "room", "protocol": "7scenes", **values}
-        return {k: v for k, v in values.items() if k not in ("arms", "seeds")}
+        # recorded before there was a choice of scene
+        values = {"scene": "room", **values}
+        dropped = {"arms", "seeds", *SCORING, *(RENDERED_ONLY if frames is not None else ())}
+        return {k: v for k, v in values.items() if k not in dropped}
 
-    same = training_settings(previous.get("settings", {})) == training_settings(json.loads(json.dumps(asdict(s))))
-    finished = previous.get("runs", []) + previous.get("other_runs", [])
+    recorded = recorded_settings(s, frames)
+    same = training_settings(previous.get("settings", {})) == training_settings(recorded)
+    legacy = _legacy_identity(previous)  # what runs recorded before held-out identities were scored on
+    finished = [{"heldout": legacy, **r} for r in previous.get("runs", []) + previous.get("other_runs", [])]
     done = {(r["arm"], r["seed"]): r for r in finished} if same else {}
-    flows = previous.get("flows") if same and previous.get("flows") else flow_profile(data["frames"], s.every)
     plan = [(arm, seed) for seed in s.seeds for arm in s.arms]
+
+    # how this call scores (the rendered held-out walk's files are known once it is rendered), and
+    # the refusal, before any work, of runs scored otherwise whose curves cannot be scored again
+    heldout = heldout_identity(out / "heldout" if eval_frames is None else eval_frames, s, out)
+    curves, scored_on = {}, {}
+    for key in plan:
+        if key in done:
+            curves[key], scored_on[key] = done[key]["curve"]["step"], done[key]["heldout"]
+        else:
+            points, scored_on[key] = _read_curve(_run_dir(out, *key))
+            curves[key] = [c["step"] for c in points]
+            scored_on[key] = scored_on[key] or (legacy if points else None)
+    _refuse_unrescorable(out, curves, scored_on, heldout)
+    without_truth = None
+    reuse_flows = same and previous.get("flows") and not previous["flows"].get("skipped")
+    if frames is not None and not reuse_flows:
+        # poses without depth (KITTI odometry as shipped): the flow profile measures the matches
+        without_truth = ground_truth_problem(frames, intrinsics)
+        if without_truth is not None:
+            log.info("the training frames' flow profile will measure their matches: %s", without_truth)
+
+    out.mkdir(parents=True, exist_ok=True)
+    data = prepare_data(out, s, frames, eval_frames, intrinsics)
+    heldout = heldout_identity(data["eval"], s, out)
+    flows = previous["flows"] if reuse_flows else flow_profile(data["frames"], s.every, intrinsics, without_truth)
     todo = [key for key in plan if key not in done]
-    # finished runs of other arms or seeds with these settings: kept, outside this run's summary
+    # finished runs of other arms or seeds with these settings: kept, outside this run's summary, each
+    # with what it was scored on
     others = [run for key, run in done.items() if key not in plan]
     runs = []
     for arm, seed in plan:
         if (arm, seed) not in done:
             if on_run is not None:
                 on_run(todo.index((arm, seed)), len(todo), arm, seed)
-            done[(arm, seed)] = run_one(out, arm, seed, data, s, progress)
-        elif not _motion_is_current(done[(arm, seed)].get("motion", {})):
+            points, stored = _read_curve(_run_dir(out, arm, seed))
+            if points and stored is None and legacy is not None:  # a curve recorded before identities were
+                _write_curve(_run_dir(out, arm, seed), points, legacy)
+            done[(arm, seed)] = run_one(out, arm, seed, data, s, progress, heldout)
+        elif heldout_changes(done[(arm, seed)]["heldout"], heldout, out):
+            done[(arm, seed)] = _rescore(out, done[(arm, seed)], data, s, heldout)
+        else:  # scored on these frames (as far as its record tells): recorded with their whole identity
+            done[(arm, seed)] = {**done[(arm, seed)], "heldout": heldout}
+        if not _motion_is_current(done[(arm, seed)].get("motion", {})):
             # finished before these figures existed
             model = _run_dir(out, arm, seed) / MODEL
             if model.is_file():
                 done[(arm, seed)]["motion"] = motion_agreement(model, str(data[ARMS[arm][0]]))
         runs.append(done[(arm, seed)])
         results = {
-            "settings": asdict(s),
+            "settings": recorded,
             "data": {k: str(v) for k, v in data.items()},
+            "intrinsics": None if intrinsics is None else np.asarray(intrinsics).tolist(),
+            "heldout": heldout,
             "flows": flows,
             "runs": runs,
             "other_runs": others,
