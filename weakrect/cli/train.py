@@ -491,7 +491,8 @@ def experiment_command(
         ui.echo(
             f"note: the pose networks of {', '.join(unordered)} give about the same translation whichever frame "
             "comes first (t rev < 0): they cannot tell which way the camera moved, and are right in one of the two "
-            "orders of each pair (README, 'Why the rectified pose networks give one direction to every pair')",
+            "orders of each pair (docs/experiment.md, 'Why the rectified pose networks give one direction to every "
+            "pair')",
             style="yellow",
         )
     flows = results.get("flows") or {}
@@ -504,6 +505,6 @@ def experiment_command(
             f"the training frames' pairs ({flows['every']} frames apart, {flows['source']}): rotational flow "
             f"{flows['rot_flow_px']:.2f} px, translational {flows['trans_flow_px']:.2f}, depth parallax "
             f"{flows['depth_parallax_px']:.2f} (the translational flow no single depth explains): rotation "
-            f"{flows['rotation_over_parallax']:.1f}x the parallax (README, 'How much the walk turns')"
+            f"{flows['rotation_over_parallax']:.1f}x the parallax (docs/experiment.md, 'How much the walk turns')"
         )
     ui.echo(f"wrote {out}/results.json and {out}/results.png")
