@@ -25,6 +25,10 @@ class MatcherUnavailableError(ConfigError):
     """The ratio-test engine asked for (``--matcher bf16`` or ``int8``) cannot run in this process. Exit code 2."""
 
 
+class OutputMismatchError(ConfigError):
+    """OUTPUT holds a dataset made from another configuration or input, and no overwrite was asked for. Exit code 2."""
+
+
 class OutputBusyError(InputError):
     """OUTPUT is locked by another weakrect run that is still working in it. Exit code 2."""
 

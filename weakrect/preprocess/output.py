@@ -25,7 +25,7 @@ from pathlib import Path
 
 from ..dataset import shards
 from ..dataset.manifest import MANIFEST
-from ..errors import ConfigError, InputError, OutputBusyError
+from ..errors import InputError, OutputBusyError, OutputMismatchError
 from ..io import atomic
 from ..io.frames import safe_name
 from .sampling import Unit
@@ -128,7 +128,7 @@ def prepare_output(out: Path, fp: str, overwrite: bool, version: str) -> RunLock
     try:
         previous = json.loads(run_file.read_text()).get("fingerprint") if run_file.is_file() else None
         if previous != fp and (run_file.is_file() or (out / MANIFEST).is_file()) and not overwrite:
-            raise ConfigError(
+            raise OutputMismatchError(
                 f"output {out} holds a dataset made with a different configuration or input (or by another "
                 f"weakrect version); pass --overwrite to replace it, or choose another OUTPUT"
             )

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from .. import synthetic
-from ..errors import ConfigError, InputError
+from ..errors import ConfigError, InputError, OutputMismatchError
 from ..io import atomic
 from ..preprocess import PreprocessConfig, preprocess
 from ..preprocess.filters import FilterConfig
@@ -262,7 +262,8 @@ def prepare_data(
 ) -> dict[str, Path]:
     """The raw sequences, the held-out frames, and the raw and rectified datasets of the same pairs
     (``intrinsics``: K of every sequence of ``frames``, as ``preprocess --intrinsics``). An OUT whose
-    datasets were made from other frames or settings is refused before either is made."""
+    datasets were made from other frames or settings is refused (preprocess refuses a dataset of another
+    fingerprint before it touches it; the rectified one is made, or checked, first)."""
     data = out / "data"
     suffix = ""
     if frames is None:
@@ -279,12 +280,18 @@ def prepare_data(
         eval_frames = out / "heldout"
         _render_walk(eval_frames, synthetic.handheld_trajectory(2 * s.heldout_frames, seed=7), s, every=2)
     paths = {"frames": Path(frames), "eval": Path(eval_frames)}
-    configs = {name: _preprocess_config(s, rectify) for name, rectify in (("rectified", True), ("raw", False))}
-    for name in configs:
+    for name, rectify in (("rectified", True), ("raw", False)):
         paths[name] = data / f"{name}{suffix}"
-    _refuse_other_datasets(out, paths, frames, configs, s, intrinsics)
-    for name, config in configs.items():
-        manifest = preprocess(frames, paths[name], config, intrinsics=intrinsics)
+        try:
+            manifest = preprocess(frames, paths[name], _preprocess_config(s, rectify), intrinsics=intrinsics)
+        except OutputMismatchError as exc:  # refused before it touched the dataset
+            # preprocess offers its --overwrite, which the experiment has not: OUT's runs were trained on it
+            raise InputError(
+                f"{paths[name]} holds a dataset made from other frames or settings (--frames, their files, "
+                f"--intrinsics, --every, --k, --width / --height, or another weakrect version) than this "
+                f"experiment's, and the runs in {out / 'runs'} were trained on it; use another OUT for this "
+                f"experiment (or delete {out} to start it again there)"
+            ) from exc
         if manifest["num_pairs"] == 0:
             totals = manifest["totals"]
             why = ", ".join(f"{n} {reason}" for reason, n in totals["rejected"].items() if n)
@@ -293,41 +300,6 @@ def prepare_data(
                 f"{paths[name]}/manifest.json has them by sequence); the comparison needs training pairs"
             )
     return paths
-
-
-def _refuse_other_datasets(
-    out: Path,
-    paths: dict[str, Path],
-    frames: str | Path,
-    configs: dict[str, PreprocessConfig],
-    s: ExperimentSettings,
-    intrinsics: np.ndarray | None,
-) -> None:
-    """InputError when OUT's datasets were made from other frames or preprocessing settings than
-    ``preprocess`` would make them from now (its fingerprint differs): ``preprocess`` would refuse them
-    and offer its ``--overwrite``, which the experiment has not, since OUT's runs were trained on them."""
-    from ..config import fingerprint
-    from ..dataset.manifest import MANIFEST
-    from ..io.sequences import discover_sequences
-    from ..preprocess.driver import _identity, plan_sequences
-    from ..preprocess.output import RUN_FILE
-
-    existing = {
-        n: p for n, p in paths.items() if n in configs and ((p / RUN_FILE).is_file() or (p / MANIFEST).is_file())
-    }
-    if not existing:
-        return
-    plans = plan_sequences(discover_sequences(frames, intrinsics), s.every)
-    for name, path in existing.items():
-        run_file = path / RUN_FILE
-        previous = json.loads(run_file.read_text()).get("fingerprint") if run_file.is_file() else None
-        if previous != fingerprint(_identity(plans, configs[name])):
-            raise InputError(
-                f"{path} holds a dataset made from other frames or settings (--frames, their files, --intrinsics, "
-                f"--every, --k, --width / --height, or another weakrect version) than this experiment's, and the "
-                f"runs in {out / 'runs'} were trained on it; use another OUT for this experiment (or delete {out} "
-                "to start it again there)"
-            )
 
 
 def ground_truth_problem(frames: str | Path, intrinsics: np.ndarray | None = None) -> str | None:
