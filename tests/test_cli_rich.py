@@ -115,6 +115,25 @@ def test_preprocess_prints_a_plain_summary_with_time_and_rate(small_synthetic, t
     assert timing and int(timing.group(1)) == 0 and f"{candidates} reused from an earlier run" in again.stdout
 
 
+def test_preprocess_that_keeps_no_pair_fails_after_its_summary(small_synthetic, tmp_path):
+    """Every pair rejected: the summary says why, then one error and exit 1 (a script must not go on
+    to train on it); an input that forms no candidate pair at all is bad input, exit 2."""
+    runner = CliRunner()
+    strict = ["preprocess", str(small_synthetic["dir"]), str(tmp_path / "ds"), *FAST_ARGS, "--jobs", "1"]
+    result = runner.invoke(main, [*strict, "--min-inliers", "100000"])
+    assert result.exit_code == 1, result.output
+    total = next(line for line in result.stdout.splitlines() if line.startswith("total")).split()
+    candidates = int(total[3])
+    assert candidates > 0 and int(total[4]) == 0 and int(total[5]) == candidates
+    assert result.output.count("error:") == 1 and "Traceback" not in result.output
+    assert f"no pair was kept: all {candidates} candidate pairs were rejected" in result.output
+    assert (tmp_path / "ds" / "manifest.json").is_file()  # complete, and empty
+
+    short = runner.invoke(main, ["preprocess", str(small_synthetic["dir"]), str(tmp_path / "ds2"), "--every", "100"])
+    assert short.exit_code == 2, short.output
+    assert short.output.count("error:") == 1 and "no candidate pairs: every sequence was skipped" in short.output
+
+
 def test_preprocess_ignores_progress_events_it_does_not_know(small_synthetic, tmp_path, monkeypatch):
     real = cli_preprocess.preprocess
     seen = []

@@ -29,6 +29,10 @@ class OutputMismatchError(ConfigError):
     """OUTPUT holds a dataset made from another configuration or input, and no overwrite was asked for. Exit code 2."""
 
 
+class NothingKeptError(WeakrectError):
+    """A run finished but kept nothing: every candidate pair was rejected. Exit code 1."""
+
+
 class OutputBusyError(InputError):
     """OUTPUT is locked by another weakrect run that is still working in it. Exit code 2."""
 

@@ -11,7 +11,7 @@ from typing import Any
 import click
 
 from ..config import to_dict, to_toml
-from ..errors import InputError
+from ..errors import InputError, NothingKeptError
 from ..io.intrinsics import parse_distortion_option, parse_intrinsics_option
 from ..preprocess import PreprocessConfig, preprocess, resolve_config
 from ..preprocess.config import DEFAULT_PRESET, ExecutionConfig, presets
@@ -101,6 +101,25 @@ def preprocess_command(
         processed=bar.processed,
         reused=bar.reused_pairs,
         workers=workers_text(config.execution),
+    )
+    check_kept(manifest, output)
+
+
+def check_kept(manifest: dict[str, Any], output: str) -> None:
+    """A run that kept no pair fails (exit 1; 2 when the input formed no candidate pair), after its
+    summary has said why: a pipeline must not go on to train on an empty dataset. OUTPUT keeps the
+    (complete, empty) dataset that says so."""
+    totals = manifest["totals"]
+    if totals["kept_pairs"]:
+        return
+    if not totals["candidate_pairs"]:
+        raise InputError(
+            f"no candidate pairs: every sequence was skipped (above), so {output} holds no pair; "
+            "give longer sequences or take the key frames closer (--every)"
+        )
+    raise NothingKeptError(
+        f"no pair was kept: all {totals['candidate_pairs']} candidate pairs were rejected (the reasons "
+        f"above), so {output} holds an empty dataset"
     )
 
 
