@@ -139,11 +139,14 @@ def test_photo_loss_counts_both_directions(views):
     truth = photo(v["d0"], v["d1"])
     assert photo(v["d0"], 1.4 * v["d1"]) > 1.1 * truth  # only direction 1 <- 0 uses depth 1
     assert photo(1.4 * v["d0"], v["d1"]) > 1.1 * truth  # only direction 0 <- 1 uses depth 0
-    # one mean over the pixels of both directions
+    # V1 (SC-SfMLearner): each direction's own mean over the pixels it keeps, the two averaged (its
+    # sum, halved), so a direction that keeps fewer pixels weighs as much as the other
     a = losses.pairwise_terms(v["i0"], v["i1"], v["d0"], v["d1"], v["pose01"], v["K"], use_dynamic_mask=False)
     b = losses.pairwise_terms(v["i1"], v["i0"], v["d1"], v["d0"], v["pose10"], v["K"], use_dynamic_mask=False)
+    each = [float((t.photo * t.mask).sum() / t.mask.sum()) for t in (a, b)]
+    assert truth == pytest.approx(sum(each) / 2, rel=1e-5)
     joint = ((a.photo * a.mask).sum() + (b.photo * b.mask).sum()) / (a.mask.sum() + b.mask.sum())
-    assert truth == pytest.approx(float(joint), rel=1e-5)
+    assert float(a.mask.sum()) != float(b.mask.sum()) and truth != pytest.approx(float(joint), rel=1e-5)
 
 
 def test_min_optimize_keeps_the_better_direction_per_pixel(views):
@@ -367,3 +370,33 @@ def test_both_recipes_are_settings():
     )
     with pytest.raises(ConfigError, match="ssim_window"):
         _cfg(ssim_window=4)
+
+
+def test_coarser_scales_are_scored_at_full_size_and_smoothness_on_scale_0_only(views):
+    """SC-SfMLearner's multi-scale loss: each coarser disparity is upsampled (nearest) to the images'
+    size and its photometric and geometry terms are added to scale 0's; the smoothness is scale 0's
+    alone, however many scales are scored."""
+    i0, i1, K = views["i0"], views["i1"], views["K"]
+    disp0 = 1 / views["d0"]
+    h, w = disp0.shape[-2:]
+    rng = torch.Generator().manual_seed(0)
+    coarse = [disp0[..., :: 2**s, :: 2**s] * (1 + 0.3 * torch.rand(1, generator=rng)) for s in range(1, 4)]
+    pyramid = [disp0] + coarse
+
+    def model(scales):
+        return SimpleNamespace(
+            depth_net=lambda x: [d.expand(x.shape[0], -1, -1, -1) for d in scales],
+            pose_net=lambda a, b: torch.tensor([[0.01, -0.002, 0.003, 0.002, -0.004, 0.001]]).expand(a.shape[0], 6),
+            rotation_net=None,
+        )
+
+    def terms(scales, n):
+        cfg = build_config(datasets=["unused"], out="unused", loss={"num_scales": n})
+        return training_losses(model(scales), i0, i1, K, cfg)
+
+    four, one = terms(pyramid, 4), terms(pyramid, 1)
+    assert float(four["smooth"]) == float(one["smooth"])
+    upsampled = [terms([F.interpolate(d, size=(h, w), mode="nearest")], 1) for d in coarse]
+    for key in ("photo", "geometry"):
+        expected = float(one[key]) + sum(float(t[key]) for t in upsampled)
+        assert float(four[key]) == pytest.approx(expected, rel=1e-5)

@@ -28,6 +28,10 @@ def test_recipes_resolve_to_the_references_settings():
     assert (pairs.loss.geometry_weight, pairs.loss.smooth_weight, pairs.model.pretrained) == (0.5, 0.1, "auto")
     arn = resolve_train_config(ARN_RECIPE, {"datasets": ["d"], "out": "o"})
     assert arn.model.arn and arn.loss.ssim_window == 7 and arn.loss.min_optimize and arn.optim.steps == 100000
+    # the depth decoders upsample as each reference's: SC-SfMLearner nearest, sc_depth_pl bilinear
+    assert (pairs.model.upsample, arn.model.upsample) == ("nearest", "bilinear")
+    # both references augment by flip and zoom only: no colour jitter
+    assert pairs.data.augment and arn.data.augment and pairs.data.colour_jitter == arn.data.colour_jitter == 0.0
     # the one deviation from sc_depth_pl (tests/train/test_train_stability.py): a detached triplet reference
     assert arn.loss.rot_triplet_detach and not pairs.loss.rot_triplet_detach
     assert (arn.loss.rot_triplet_margin, arn.loss.rot_triplet_weight, arn.loss.rot_consistency_weight) == (
@@ -93,3 +97,87 @@ def test_imagenet_weights_come_from_the_hub_cache(tmp_path, monkeypatch):
     torch.save(state, path)
     weights, what = pretrained.encoder_weights("imagenet")
     assert what.startswith("imagenet") and torch.equal(weights["conv1.weight"], state["conv1.weight"])
+
+
+def test_the_encoders_take_the_normalised_images_as_they_are(tmp_path):
+    """The data pipeline normalises the images ((x - 0.45) / 0.225); the encoders feed them to conv1
+    unchanged, as both references' encoders do (they used to normalise them a second time). A network
+    trained that way is still scored as it was trained, and its training cannot be resumed."""
+    import numpy as np
+
+    from weakrect.config import to_dict
+    from weakrect.errors import ConfigError
+    from weakrect.train.config import build_config
+    from weakrect.train.data import normalize
+    from weakrect.train.evaluate import DepthPredictor, load_model
+    from weakrect.train.networks import DispResNet
+    from weakrect.train.trainer import INPUT_NORMALISATION, SCDepth, _check_resumable
+
+    torch.manual_seed(0)
+    model = SCDepth(False).eval()
+    seen = {}
+    for name, net in (("depth", model.depth_net), ("pose", model.pose_net)):
+        net.encoder.conv1.register_forward_hook(lambda m, args, out, name=name: seen.__setitem__(name, args[0]))
+    x0, x1 = normalize(torch.rand(1, 3, 48, 64)), normalize(torch.rand(1, 3, 48, 64))
+    with torch.no_grad():
+        model.depth_net(x0)
+        model.pose_net(x0, x1)
+    assert torch.equal(seen["depth"], x0) and torch.equal(seen["pose"], torch.cat([x0, x1], 1))
+
+    rgb = (np.random.default_rng(0).random((48, 64, 3)) * 255).astype(np.uint8)
+    weights = model.state_dict()
+    about = {"step": 3, "config": to_dict(build_config(datasets=["d"], out="r")), "size": [64, 48], "weights": weights}
+    image = normalize(torch.from_numpy(rgb.astype(np.float32).transpose(2, 0, 1) / 255.0)[None])
+    depths = {}
+    for kind, recorded in (("now", INPUT_NORMALISATION), ("twice", {"mean": 0.45, "std": 0.225}), ("before", None)):
+        ckpt = dict(about, **({"input": recorded} if recorded else {}))
+        torch.save(ckpt, tmp_path / f"{kind}.pt")
+        depths[kind] = DepthPredictor(tmp_path / f"{kind}.pt")(rgb)
+        net = load_model(tmp_path / f"{kind}.pt")[0]
+        assert net.depth_net.encoder.renormalise == net.pose_net.encoder.renormalise == (kind == "twice")
+    twice = DispResNet().eval()
+    twice.load_state_dict({k[len("depth_net.") :]: v for k, v in weights.items() if k.startswith("depth_net.")})
+    twice.encoder.renormalise = True
+    with torch.no_grad():
+        expected = twice.depth(image)[0, 0].numpy()
+    np.testing.assert_allclose(depths["twice"], expected, rtol=1e-5)
+    # a network of before the normalisation moved into the data pipeline took [0, 1] and normalised
+    # once, inside: today's network on normalised images
+    np.testing.assert_array_equal(depths["before"], depths["now"])
+    assert np.abs(depths["twice"] - depths["now"]).max() > 1e-3 * np.abs(depths["now"]).max()
+
+    with pytest.raises(ConfigError, match="normalised their input a second time"):
+        _check_resumable({"input": {"mean": 0.45, "std": 0.225}, "config": {}}, None, [])
+
+
+def test_the_decoders_upsampling_is_a_setting_its_checkpoint_keeps(tmp_path):
+    """sc-v2-arn's depth decoder upsamples bilinearly (sc_depth_pl's DepthNet), sc-pairs' by nearest
+    neighbour (SC-SfMLearner's DispResNet); eval rebuilds a run's decoder as it was trained."""
+    import numpy as np
+
+    from weakrect.config import to_dict
+    from weakrect.train.config import build_config
+    from weakrect.train.evaluate import DepthPredictor
+    from weakrect.train.networks import DispResNet
+    from weakrect.train.trainer import INPUT_NORMALISATION, SCDepth
+
+    torch.manual_seed(0)
+    x = torch.randn(1, 3, 40, 56)
+    nearest, bilinear = DispResNet("nearest").eval(), DispResNet("bilinear").eval()
+    bilinear.load_state_dict(nearest.state_dict())
+    with torch.no_grad():
+        a, b = nearest.depth(x), bilinear.depth(x)
+    assert a.shape == b.shape == (1, 1, 40, 56) and (a - b).abs().max() > 1e-4
+    with pytest.raises(ValueError):
+        DispResNet("bicubic")
+    rgb = (np.random.default_rng(1).random((40, 56, 3)) * 255).astype(np.uint8)
+    depths = []
+    for mode in ("nearest", "bilinear"):
+        config = to_dict(build_config(datasets=["d"], out="r", upsample=mode))
+        model = SCDepth.from_config(build_config(datasets=["d"], out="r", upsample=mode).model)
+        assert model.depth_net.decoder.upsample == mode
+        model.depth_net.load_state_dict(nearest.state_dict())
+        ckpt = {"step": 1, "config": config, "size": [56, 40], "input": INPUT_NORMALISATION}
+        torch.save({**ckpt, "weights": model.state_dict()}, tmp_path / f"{mode}.pt")
+        depths.append(DepthPredictor(tmp_path / f"{mode}.pt")(rgb))
+    assert np.abs(depths[0] - depths[1]).max() > 1e-4

@@ -125,14 +125,15 @@ def test_split_is_by_sequence_name_and_stable():
 
 def test_a_dataset_without_pairs_is_bad_input_for_every_command(small_synthetic, tmp_path):
     """A preprocess run that kept no pair (here one key frame: nothing to pair) writes a valid, empty
-    dataset; train, eval --pairs, export and inspect --sheet refuse it as bad input (exit 2)."""
+    dataset and says so (exit 2: its input forms no pair); train, eval --pairs, export and inspect
+    --sheet refuse that dataset as bad input (exit 2)."""
     seq = tmp_path / "seq"
     seq.mkdir()
     for name in ("frame-000000.color.png", "camera-intrinsics.txt"):
         shutil.copy(small_synthetic["dir"] / name, seq / name)
     runner = CliRunner()
     result = runner.invoke(main, ["preprocess", str(seq), str(tmp_path / "ds"), "--jobs", "1"])
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 2 and "no candidate pairs" in result.output, result.output
     assert len(open_dataset(tmp_path / "ds")) == 0
     with pytest.raises(InputError, match="no pairs"):
         PairDataset([])

@@ -131,6 +131,8 @@ def test_rotation_warp_removes_the_rotation_of_a_pair(views):
     before = float((i0 - i1).abs().mean())
     after = float(losses.masked_mean((i0 - warped).abs().mean(1, keepdim=True), valid))
     assert after < 0.2 * before and float(valid.mean()) > 0.85
+    # what the networks see outside the valid region is zero, as sc_depth_pl's warp gives it
+    assert float(valid.mean()) < 0.99 and float((warped * (1 - valid)).abs().max()) == 0.0
 
 
 def test_flip_keeps_the_projection_consistent_with_the_mirrored_K(views):
@@ -168,6 +170,25 @@ def test_scale_crop_and_resize_match_a_rendering_with_the_new_K(views):
     naive = Ks.copy()
     naive[:2, 2] = K[:2, 2] / 2  # the half-pixel error this project guards against
     assert err(small, Ks) < 0.8 * err(small, naive)
+
+
+def test_default_augmentation_is_the_references_flip_and_zoom(views):
+    """As SC-SfMLearner's and sc_depth_pl's transforms: x and y zoomed apart in [1, 1.15] (K's two
+    focal lengths scaled by their own factors), the colours left as they are; jitter only when asked."""
+    K = views["K"]
+    flat = [np.broadcast_to(np.float32([0.3, 0.5, 0.7]), (H, W, 3)).copy() for _ in range(2)]
+    ratios = []
+    for i in range(20):
+        images, K_aug = Augmentation().apply(list(flat), K, np.random.default_rng([1, i]))
+        assert all(np.allclose(im, flat[0], atol=1e-6) for im in images)
+        sx, sy = abs(K_aug[0, 0]) / K[0, 0], K_aug[1, 1] / K[1, 1]
+        assert 1.0 <= sx <= 1.15 + 0.01 and 1.0 <= sy <= 1.15 + 0.01
+        ratios.append(sx / sy)
+    assert np.ptp(ratios) > 0.05  # the two zooms are drawn apart
+    jittered, _ = Augmentation(brightness=0.2, contrast=0.2, saturation=0.2).apply(
+        list(flat), K, np.random.default_rng([1, 0])
+    )
+    assert np.abs(jittered[0] - flat[0]).max() > 1e-3
 
 
 def test_augmentation_is_a_function_of_its_generator(views):

@@ -37,7 +37,15 @@ class DataConfig:
     batch_size: int = setting(8, "Pairs per optimiser step.")
     width: int | None = setting(None, "Training width in pixels (default: the stored images').")
     height: int | None = setting(None, "Training height in pixels (default: the stored images').")
-    augment: bool = setting(True, "Random flip, scale-and-crop and colour jitter (K kept consistent).")
+    augment: bool = setting(
+        True,
+        "Random flip and scale-and-crop (x and y zoomed apart in [1, 1.15], as both references; K kept consistent).",
+    )
+    colour_jitter: float = setting(
+        0.0,
+        "With --augment: brightness, contrast and saturation factors each drawn in [1 - v, 1 + v] "
+        "(0: none, as both references).",
+    )
     val_fraction: float = setting(0.0, "Share of sequences held out for validation losses.")
 
     def validate(self) -> None:
@@ -46,6 +54,7 @@ class DataConfig:
         check(self, "width", self.width is None or self.width >= 32, "must be >= 32")
         check(self, "height", self.height is None or self.height >= 32, "must be >= 32")
         check(self, "val_fraction", 0.0 <= self.val_fraction < 1.0, "must be in [0, 1)")
+        check(self, "colour_jitter", 0.0 <= self.colour_jitter < 1.0, "must be in [0, 1)")
 
 
 @dataclass(frozen=True)
@@ -66,6 +75,12 @@ class ModelConfig:
         0.01,
         "Factor on the pose network's output (radians and translation units); the references' 0.01 makes a "
         "5 deg turn a raw output of about 9.",
+    )
+
+    upsample: str = setting(
+        "nearest",
+        "The depth decoder's upsampling: nearest (SC-SfMLearner's DispResNet) or bilinear (sc_depth_pl's DepthNet).",
+        choices=("nearest", "bilinear"),
     )
 
     def validate(self) -> None:
@@ -104,7 +119,11 @@ class LossConfig:
         choices=("constant", "random"),
     )
     rot_random_max: float = setting(0.05, "Largest angle of the random fallback rotation, radians (uniform).")
-    num_scales: int = setting(1, "Disparity scales in the loss (SC-Depth's release uses 1).")
+    num_scales: int = setting(
+        1,
+        "Disparity scales in the loss: each coarser one upsampled to the images' size, its photometric and "
+        "geometry terms added; smoothness on scale 0 (SC-SfMLearner's multi-scale loss; SC-Depth's releases use 1).",
+    )
     ssim: bool = setting(True, "0.15 L1 + 0.85 SSIM (else L1) photometric error.")
     ssim_window: int = setting(3, "SSIM window size in pixels (odd; SC-SfMLearner 3, sc_depth_pl 7).")
     auto_mask: bool = setting(True, "Drop pixels that match better unwarped.")

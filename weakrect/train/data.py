@@ -73,12 +73,18 @@ def flip_horizontal(images: Sequence[np.ndarray], K: np.ndarray) -> tuple[list[n
 
 
 def scale_and_crop(
-    images: Sequence[np.ndarray], K: np.ndarray, scale: float, x0_frac: float, y0_frac: float
+    images: Sequence[np.ndarray],
+    K: np.ndarray,
+    scale: float | tuple[float, float],
+    x0_frac: float,
+    y0_frac: float,
 ) -> tuple[list[np.ndarray], np.ndarray]:
-    """Zoom in by ``scale`` >= 1 and crop back to the original size at the offset given as fractions
+    """Zoom in by ``scale`` >= 1 (one factor, or ``(x, y)`` factors apart, as the references'
+    RandomScaleCrop draws them) and crop back to the original size at the offset given as fractions
     of the slack; K is scaled and shifted by the crop."""
     h, w = images[0].shape[:2]
-    sw, sh = max(w, int(round(w * scale))), max(h, int(round(h * scale)))
+    sx, sy = (scale, scale) if np.isscalar(scale) else scale
+    sw, sh = max(w, int(round(w * sx))), max(h, int(round(h * sy)))
     x0, y0 = int(round(x0_frac * (sw - w))), int(round(y0_frac * (sh - h)))
     out = [cv2.resize(im, (sw, sh), interpolation=cv2.INTER_LINEAR)[y0 : y0 + h, x0 : x0 + w] for im in images]
     K = scale_intrinsics(K, sw / w, sh / h)
@@ -105,27 +111,35 @@ def color_jitter(
 
 @dataclass(frozen=True)
 class Augmentation:
-    """Random augmentation parameters; each transform keeps K consistent with the images."""
+    """Random augmentation parameters; each transform keeps K consistent with the images.
+
+    The defaults are both references' (SC-SfMLearner's and sc_depth_pl's training transforms): a
+    horizontal flip with probability 0.5 and a zoom drawn in [1, 1.15] for x and y apart, cropped back
+    at a random offset; no colour jitter (``brightness``, ``contrast``, ``saturation``: each a factor
+    drawn in [1 - v, 1 + v]; 0 leaves the colours as they are)."""
 
     flip_prob: float = 0.5
     max_scale: float = 1.15
-    brightness: float = 0.2
-    contrast: float = 0.2
-    saturation: float = 0.2
+    brightness: float = 0.0
+    contrast: float = 0.0
+    saturation: float = 0.0
 
     def apply(
         self, images: list[np.ndarray], K: np.ndarray, rng: np.random.Generator
     ) -> tuple[list[np.ndarray], np.ndarray]:
         # Draw every number first so that the stream of draws does not depend on the branches taken.
         flip = rng.random() < self.flip_prob
-        scale = rng.uniform(1.0, self.max_scale)
+        scale = tuple(rng.uniform(1.0, self.max_scale, size=2))
         x0, y0 = rng.random(), rng.random()
-        jitter = rng.uniform(-1, 1, size=3) * (self.brightness, self.contrast, self.saturation) + 1.0
+        amounts = (self.brightness, self.contrast, self.saturation)
+        jitter = rng.uniform(-1, 1, size=3) * amounts + 1.0
         if flip:
             images, K = flip_horizontal(images, K)
         if self.max_scale > 1.0:
             images, K = scale_and_crop(images, K, scale, x0, y0)
-        return color_jitter(images, *jitter), K
+        if any(amounts):
+            images = color_jitter(images, *jitter)
+        return images, K
 
 
 # --- the dataset ------------------------------------------------------------------------------------

@@ -50,6 +50,7 @@ from .trainer import (
     checkpoint_config,
     checkpoint_weights,
     load_checkpoint,
+    match_input,
     resolve_device,
 )
 
@@ -172,12 +173,11 @@ class DepthPredictor:
         self.size = tuple(int(v) for v in ckpt["size"])  # (width, height)
         self.device = resolve_device(device)
         self.precision = resolve_precision(precision, self.device)
-        # runs made before the networks took normalised images recorded no "input"
-        self.normalise = "input" in ckpt
-        self.net = DispResNet()
+        self.net = DispResNet(checkpoint_config(ckpt).model.upsample)
         prefix = "depth_net."
         weights = checkpoint_weights(ckpt)
         self.net.load_state_dict({k[len(prefix) :]: v for k, v in weights.items() if k.startswith(prefix)})
+        match_input(ckpt, self.net)
         self.net.to(self.device).eval()
 
     @torch.no_grad()
@@ -186,9 +186,7 @@ class DepthPredictor:
         h, w = shape if shape is not None else rgb.shape[:2]
         interp = cv2.INTER_AREA if self.size[0] < rgb.shape[1] else cv2.INTER_LINEAR
         small = cv2.resize(rgb, self.size, interpolation=interp).astype(np.float32) / 255.0
-        x = torch.from_numpy(small.transpose(2, 0, 1)).unsqueeze(0).to(self.device)
-        if self.normalise:
-            x = normalize(x)
+        x = normalize(torch.from_numpy(small.transpose(2, 0, 1)).unsqueeze(0).to(self.device))
         with autocast(self.device, self.precision):
             depth = self.net.depth(x)
         depth = F.interpolate(depth.float(), size=(h, w), mode="bilinear", align_corners=False)
@@ -332,6 +330,7 @@ def load_model(run_or_checkpoint: str | os.PathLike) -> tuple[SCDepth, dict[str,
     ckpt = load_checkpoint(resolve_checkpoint(run_or_checkpoint))
     model = SCDepth.from_config(checkpoint_config(ckpt).model)
     model.load_state_dict(checkpoint_weights(ckpt))
+    match_input(ckpt, model)
     return model.eval(), ckpt
 
 

@@ -146,8 +146,9 @@ def inverse_warp(
 def rotation_warp(img: torch.Tensor, R: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Re-render ``img`` (camera 1) as seen by camera 1 rotated so that ``X1 = R @ X_new``, by the
     homography ``K @ R @ inv(K)``; with R the rotation of camera 0 in camera 1, the result differs from
-    camera 0 by a translation only. Returns the image and its validity (B, 1, H, W)."""
+    camera 0 by a translation only. Returns the image, zero where it is not valid (as sc_depth_pl's
+    ``inverse_rotation_warp`` gives it to the networks), and its validity (B, 1, H, W)."""
     b, _, h, w = img.shape
     src = K @ R @ torch.linalg.inv(K) @ _pixels(h, w, img)
     grid, _, valid = _to_grid(src, h, w)
-    return sample(img, grid), valid
+    return sample(img, grid) * valid, valid

@@ -154,17 +154,21 @@ def photo_and_geometry_loss(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Photometric and geometry-consistency losses over both directions of a pair: frame 1 warped
     into frame 0 by ``depth0`` and ``pose01`` (0 -> 1), and frame 0 into frame 1 by ``depth1`` and
-    ``pose10``; each a mean over the pixels both directions keep. With ``min_optimize`` (V2) each
-    pixel position keeps only the direction with the lower colour error (``torch.argmin`` over the
-    stacked directions, as sc_depth_pl does). ``options``: those of ``pairwise_terms``."""
+    ``pose10``. Without ``min_optimize`` (V1) each is the mean of the two directions' own means over
+    the pixels each keeps (SC-SfMLearner sums them, and its smoothness over both frames: half of every
+    term, a constant factor); with ``min_optimize`` (V2) each pixel position keeps only the direction
+    with the lower colour error (``torch.argmin`` over the stacked directions, as sc_depth_pl does)
+    and the mean is over the kept pixels. ``options``: those of ``pairwise_terms``."""
     a = pairwise_terms(img0, img1, depth0, depth1, pose01, K, src_valid=valid1, **options)
     b = pairwise_terms(img1, img0, depth1, depth0, pose10, K, tgt_valid=valid1, **options)
+    if not min_optimize:
+        photo = (masked_mean(a.photo, a.mask) + masked_mean(b.photo, b.mask)) / 2
+        return photo, (masked_mean(a.geometry, a.mask) + masked_mean(b.geometry, b.mask)) / 2
     photo = torch.cat([a.photo, b.photo], 1)
     geometry = torch.cat([a.geometry, b.geometry], 1)
     mask = torch.cat([a.mask, b.mask], 1)
-    if min_optimize:
-        best = torch.cat([a.color, b.color], 1).argmin(1, keepdim=True)
-        photo, geometry, mask = (x.gather(1, best) for x in (photo, geometry, mask))
+    best = torch.cat([a.color, b.color], 1).argmin(1, keepdim=True)
+    photo, geometry, mask = (x.gather(1, best) for x in (photo, geometry, mask))
     return masked_mean(photo, mask), masked_mean(geometry, mask)
 
 

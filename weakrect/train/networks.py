@@ -48,15 +48,23 @@ class ConvBlock(nn.Module):
         return self.act(self.conv(self.pad(x)))
 
 
+UPSAMPLE_MODES = ("nearest", "bilinear")
+_ALIGN = {"nearest": {}, "bilinear": {"align_corners": False}}
+
+
 class DepthDecoder(nn.Module):
     """U-Net decoder over the encoder's skips; a sigmoid head at each of scales 0-3.
 
     Each upsampling goes to the size of the next skip (scale 0: the input size) rather than by
-    exactly 2, so inputs need not be multiples of 32.
+    exactly 2, so inputs need not be multiples of 32; ``upsample`` is its interpolation: ``nearest``
+    (SC-SfMLearner's DispResNet) or ``bilinear`` (sc_depth_pl's DepthNet, without corner alignment).
     """
 
-    def __init__(self):
+    def __init__(self, upsample: str = "nearest"):
         super().__init__()
+        if upsample not in UPSAMPLE_MODES:
+            raise ValueError(f"upsample must be one of {UPSAMPLE_MODES}, not {upsample!r}")
+        self.upsample = upsample
         enc, dec = ENCODER_CHANNELS, DECODER_CHANNELS
         self.upconv0 = nn.ModuleList()
         self.upconv1 = nn.ModuleList()
@@ -73,7 +81,7 @@ class DepthDecoder(nn.Module):
         for i in range(4, -1, -1):
             x = self.upconv0[i](x)
             target = features[i - 1].shape[-2:] if i > 0 else size
-            x = F.interpolate(x, size=tuple(target), mode="nearest")
+            x = F.interpolate(x, size=tuple(target), mode=self.upsample, **_ALIGN[self.upsample])
             if i > 0:
                 x = torch.cat([x, features[i - 1]], 1)
             x = self.upconv1[i](x)
@@ -86,10 +94,10 @@ class DepthDecoder(nn.Module):
 class DispResNet(nn.Module):
     """(B, 3, H, W) normalised image -> list of four (B, 1, H/2^s, W/2^s) disparities, s = 0..3."""
 
-    def __init__(self):
+    def __init__(self, upsample: str = "nearest"):
         super().__init__()
         self.encoder = ResNet18Encoder(3)
-        self.decoder = DepthDecoder()
+        self.decoder = DepthDecoder(upsample)
 
     def forward(self, img: torch.Tensor) -> list[torch.Tensor]:
         return self.decoder(self.encoder(img), img.shape[-2:])

@@ -18,7 +18,9 @@ from ..errors import InputError
 # Channels of the five feature maps the encoder returns (strides 2, 4, 8, 16, 32).
 ENCODER_CHANNELS = (64, 64, 128, 256, 512)
 
-# ImageNet-style input normalisation of monodepth2 and SC-Depth, for images in [0, 1].
+# The input normalisation of monodepth2 and SC-Depth, for images in [0, 1]: the data pipeline applies
+# it (weakrect.train.data.normalize); the encoder applies it again only for the networks that weakrect
+# trained that way by mistake (``renormalise``, below).
 INPUT_MEAN = 0.45
 INPUT_STD = 0.225
 
@@ -49,14 +51,19 @@ class BasicBlock(nn.Module):
 class ResNet18Encoder(nn.Module):
     """ResNet-18 without its classifier, returning the five feature maps of a (B, C, H, W) image.
 
-    Input: images in [0, 1], ``in_channels`` = 3 x number of stacked images; they are normalised
-    inside. Output: a list of (B, 64, H/2, W/2), (B, 64, H/4, W/4), (B, 128, H/8, W/8),
+    Input: images normalised as the data pipeline gives them (``(x - 0.45) / 0.225`` of RGB in
+    [0, 1], :func:`weakrect.train.data.normalize`), ``in_channels`` = 3 x number of stacked images;
+    the encoder takes them as they are, as both references' encoders do. ``renormalise = True``
+    normalises them a second time, as weakrect's encoder did from 2026-12-15 to 2026-12-18: only for
+    networks trained that way (``trainer.trained_renormalised``).
+    Output: a list of (B, 64, H/2, W/2), (B, 64, H/4, W/4), (B, 128, H/8, W/8),
     (B, 256, H/16, W/16), (B, 512, H/32, W/32) (sizes rounded up, any H and W are accepted).
     """
 
     def __init__(self, in_channels: int = 3):
         super().__init__()
         self.in_channels = in_channels
+        self.renormalise = False
         self.conv1 = nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False)
         self.bn1 = nn.BatchNorm2d(64)
         self.relu = nn.ReLU(inplace=True)
@@ -73,7 +80,8 @@ class ResNet18Encoder(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        x = (x - INPUT_MEAN) / INPUT_STD
+        if self.renormalise:
+            x = (x - INPUT_MEAN) / INPUT_STD
         f0 = self.relu(self.bn1(self.conv1(x)))
         f1 = self.layer1(self.maxpool(f0))
         f2 = self.layer2(f1)

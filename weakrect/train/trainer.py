@@ -45,13 +45,13 @@ from ..dataset.split import split_pairs
 from ..errors import ConfigError, InputError, Terminated, WeakrectError
 from ..io import atomic
 from . import losses
-from .config import DEFAULT_EPOCHS, ModelConfig, TrainConfig, build_config, sectioned
+from .config import DEFAULT_EPOCHS, DataConfig, ModelConfig, TrainConfig, build_config, sectioned
 from .data import IMAGE_MEAN, IMAGE_STD, Augmentation, PairDataset, make_loader
-from .geometry import euler2mat, pose_vec2mat, rotation_warp, scale_intrinsics
+from .geometry import euler2mat, pose_vec2mat, rotation_warp
 from .networks import POSE_SCALE, DispResNet, PoseResNet, RotationNet, init_from_imagenet
 from .precision import autocast, resolve_precision
 from .pretrained import encoder_weights
-from .resnet import read_torch_file
+from .resnet import ResNet18Encoder, read_torch_file
 
 log = logging.getLogger("weakrect")
 
@@ -59,7 +59,9 @@ CHECKPOINT_DIR = "checkpoints"
 LAST = "last.pt"
 MODEL = "model.pt"  # the weights alone, beside the run's checkpoints
 # what the networks' input is, recorded with the weights: images in [0, 1], then data.normalize
-INPUT_NORMALISATION = {"mean": IMAGE_MEAN, "std": IMAGE_STD}
+# "passes": how often the networks' input was normalised; checkpoints of 2026-12-15 to 2026-12-18
+# recorded the normalisation without it, when the encoder normalised the normalised images again
+INPUT_NORMALISATION = {"mean": IMAGE_MEAN, "std": IMAGE_STD, "passes": 1}
 RNG_KEY = "rng"  # in checkpoints/last.pt: the state of the training's generator (training_losses)
 RNG_SEED_OFFSET = 7919  # the generator's seed is optim.seed plus this (not torch's global seed)
 
@@ -84,16 +86,16 @@ class TrainResult:
 class SCDepth(nn.Module):
     """The networks of a run: depth, pose and (with ARN) rotation."""
 
-    def __init__(self, arn: bool = False, pose_scale: float = POSE_SCALE):
+    def __init__(self, arn: bool = False, pose_scale: float = POSE_SCALE, upsample: str = "nearest"):
         super().__init__()
-        self.depth_net = DispResNet()
+        self.depth_net = DispResNet(upsample)
         self.pose_net = PoseResNet(pose_scale)
         self.rotation_net = RotationNet() if arn else None
 
     @classmethod
     def from_config(cls, model: ModelConfig) -> SCDepth:
         """The networks a run's ``[model]`` settings describe (training, and reading its checkpoint back)."""
-        return cls(model.arn, model.pose_scale)
+        return cls(model.arn, model.pose_scale, model.upsample)
 
 
 def resolve_device(name: str | None) -> torch.device:
@@ -152,24 +154,21 @@ def training_losses(
     pose01, pose10 = pose_vec2mat(poses[:b]), pose_vec2mat(poses[b:])
     photo = geometry = smooth = img0.new_zeros(())
     h, w = img0.shape[-2:]
+    # SC-SfMLearner's multi-scale loss: each coarser scale's depth upsampled (nearest) to the images'
+    # size and scored there with the same K and masks, the scales' terms summed; smoothness on scale 0
     for s in range(cfg.loss.num_scales):
         depth0, depth1 = (1.0 / disps[s]).split(b)
-        hs, ws = depth0.shape[-2:]
-        if (hs, ws) == (h, w):
-            i0, i1, Ks, v1 = img0, img1, K, valid1
-        else:
-            i0, i1 = (F.interpolate(x, size=(hs, ws), mode="area") for x in (img0, img1))
-            Ks = scale_intrinsics(K, ws / w, hs / h)
-            v1 = None if valid1 is None else (F.interpolate(valid1, size=(hs, ws), mode="area") > 0.999).to(i0.dtype)
+        if depth0.shape[-2:] != (h, w):
+            depth0, depth1 = (F.interpolate(d, size=(h, w), mode="nearest") for d in (depth0, depth1))
         p, g = losses.photo_and_geometry_loss(
-            i0,
-            i1,
+            img0,
+            img1,
             depth0,
             depth1,
             pose01,
             pose10,
-            Ks,
-            valid1=v1,
+            K,
+            valid1=valid1,
             min_optimize=lc.min_optimize,
             use_ssim=lc.ssim,
             ssim_window=lc.ssim_window,
@@ -178,12 +177,11 @@ def training_losses(
             use_dynamic_mask=lc.dynamic_mask,
             dynamic_mask_detach=lc.dynamic_mask_detach,
         )
-        photo = photo + p / lc.num_scales
-        geometry = geometry + g / lc.num_scales
-        s = losses.smoothness_loss(depth0, i0)
-        if lc.smooth_both_frames:
-            s = (s + losses.smoothness_loss(depth1, i1)) / 2
-        smooth = smooth + s / lc.num_scales
+        photo, geometry = photo + p, geometry + g
+    depth0, depth1 = (1.0 / disps[0]).split(b)
+    smooth = losses.smoothness_loss(depth0, img0)
+    if lc.smooth_both_frames:
+        smooth = (smooth + losses.smoothness_loss(depth1, img1)) / 2
     terms.update(photo=photo, geometry=geometry, smooth=smooth)
     total = cfg.loss.photo_weight * photo + cfg.loss.geometry_weight * geometry + cfg.loss.smooth_weight * smooth
     if model.rotation_net is not None:
@@ -203,6 +201,26 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     if not isinstance(ckpt, dict) or not {"step", "config"} <= set(ckpt) or not {"model", "weights"} & set(ckpt):
         raise InputError(f"{path} is not a weakrect training checkpoint or model")
     return ckpt
+
+
+def trained_renormalised(ckpt: dict[str, Any]) -> bool:
+    """Whether a checkpoint's networks were trained on images normalised twice: the data pipeline's
+    normalisation, then the encoder's own again (weakrect from 2026-12-15 to 2026-12-18, whose
+    checkpoints record ``input`` without ``passes``). Earlier checkpoints (no ``input``) took images
+    in [0, 1] and normalised them once, inside: the same networks as today's, fed normalised images."""
+    recorded = ckpt.get("input")
+    return isinstance(recorded, dict) and "passes" not in recorded
+
+
+def match_input(ckpt: dict[str, Any], *nets: nn.Module) -> None:
+    """Make the encoders of ``nets`` take their input as ``ckpt``'s networks were trained to: a second
+    normalisation inside (``ResNet18Encoder.renormalise``) for those that were trained on images
+    normalised twice (:func:`trained_renormalised`)."""
+    twice = trained_renormalised(ckpt)
+    for net in nets:
+        for module in net.modules():
+            if isinstance(module, ResNet18Encoder):
+                module.renormalise = twice
 
 
 def checkpoint_weights(ckpt: dict[str, Any]) -> dict[str, torch.Tensor]:
@@ -250,7 +268,20 @@ def checkpoint_config(ckpt: dict[str, Any]) -> TrainConfig:
     return build_config(sectioned(ckpt["config"]))
 
 
+def _augmentation(data: DataConfig) -> Augmentation | None:
+    if not data.augment:
+        return None
+    jitter = data.colour_jitter
+    return Augmentation(brightness=jitter, contrast=jitter, saturation=jitter)
+
+
 def _check_resumable(ckpt: dict[str, Any], cfg: TrainConfig, datasets: list[dict[str, str]]) -> None:
+    if trained_renormalised(ckpt):
+        raise ConfigError(
+            "--resume: this run was trained by a weakrect (2026-12-15 to 2026-12-18) whose networks "
+            "normalised their input a second time; today's take it as the references' do, so its "
+            "training cannot go on (eval still scores it as it was trained): start a new run in another --out"
+        )
     old, new = checkpoint_config(ckpt).identity(), cfg.identity()
     changed = sorted(
         f"{section}.{k}"
@@ -414,9 +445,7 @@ def _train(
             cfg.data.val_fraction,
             len({r.sequence for r in train_refs}),
         )
-    train_set = PairDataset(
-        train_refs, size, Augmentation() if cfg.data.augment else None, cfg.optim.seed, shuffle=True
-    )
+    train_set = PairDataset(train_refs, size, _augmentation(cfg.data), cfg.optim.seed, shuffle=True)
     val_set = PairDataset(val_refs, train_set.size, None, cfg.optim.seed, shuffle=False) if val_refs else None
     total = cfg.optim.steps or math.ceil((cfg.optim.epochs or DEFAULT_EPOCHS) * len(train_set) / cfg.data.batch_size)
 
