@@ -84,6 +84,16 @@ def _read(path):
     return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
 
 
+def test_val_txt_is_empty_by_default(dataset, tmp_path):
+    """The authors' train.py reads val.txt with loaders that need depth ground truth or sequence
+    folders, not pair folders: by default every pair folder is in train.txt and val.txt is empty."""
+    src, expected = dataset
+    summary = export(src, tmp_path / "sc", "sc-depth")
+    assert (tmp_path / "sc" / "val.txt").read_text() == ""
+    assert len((tmp_path / "sc" / "train.txt").read_text().split()) == len(summary["sequences"]) == 3
+    assert {s["split"] for s in summary["sequences"]} == {"train"}
+
+
 def test_export_reads_back_with_the_authors_loader(dataset, tmp_path):
     src, expected = dataset
     out = tmp_path / "sc"

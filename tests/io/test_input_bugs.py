@@ -10,6 +10,7 @@ import struct
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -135,6 +136,73 @@ def test_rotation_tagged_video_decodes_in_the_sensor_frame(clip, small_synthetic
         i, j = (10 * int(f) for f in (f0, f1))  # video frame n is the sequence's key frame 10 n
         R_gt = (np.linalg.inv(poses[j]) @ poses[i])[:3, :3]
         assert rotation_angle_deg(np.frombuffer(R).reshape(3, 3) @ R_gt.T) < 1.0
+
+
+def _mjpg_with_a_damaged_frame(path: Path, frames: int, damaged: int) -> None:
+    """An MJPG AVI of ``frames`` frames whose frame ``damaged`` has its JPEG header zeroed."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (160, 120))
+    for i in range(frames):
+        image = np.full((120, 160, 3), (i * 5) % 255, np.uint8)
+        cv2.putText(image, str(i), (10, 60), 0, 1, (255, 255, 255), 2)
+        writer.write(image)
+    writer.release()
+    data = bytearray(path.read_bytes())
+    starts = [i for i in range(len(data) - 2) if data[i : i + 3] == b"\xff\xd8\xff"]
+    assert len(starts) == frames
+    data[starts[damaged] : starts[damaged] + 200] = bytes(200)
+    path.write_bytes(bytes(data))
+
+
+def test_a_video_is_read_past_a_damaged_frame_and_a_truncated_one_says_so(tmp_path, caplog):
+    """OpenCV decodes the frames after a damaged one: they are kept, the damaged key frame is named
+    as corrupt (warned, recorded for the manifest), and a file cut short is warned about with the
+    frame count its container gives (it ended the scan without a word before)."""
+    clip = tmp_path / "clip.avi"
+    _mjpg_with_a_damaged_frame(clip, 40, 20)
+    with caplog.at_level("WARNING", logger="weakrect"):
+        assert [i for i, _ in video.iter_video_frames(clip, 5)] == [0, 5, 10, 15, 25, 30, 35]
+    assert "1 unreadable frame(s) skipped: 20" in caplog.text
+    record = tmp_path / "record.json"
+    names, count = video.cache_key_frames(clip, 5, (160, 120), tmp_path / "cache", record=record)
+    assert count == 40 and "000020" not in names and "000035" in names
+    assert video.recorded_unreadable(record) == ["000020"]
+
+    caplog.clear()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(clip.read_bytes()[: int(0.6 * clip.stat().st_size)])
+    with caplog.at_level("WARNING", logger="weakrect"):
+        last = max(i for i, _ in video.iter_video_frames(cut, 1))
+    assert 10 < last < 39 and f"decoding ended at frame {last + 1} of the 40 its container gives" in caplog.text
+
+
+def test_videos_in_folders_named_like_depth_ones_and_other_containers_are_sequences(tmp_path):
+    """A phone user's ``normal/`` or ``labels/`` folder of clips is not a depth map's folder: its
+    videos are sequences (they were skipped without a word), its images still are not frames, nor is
+    a video named as depth; .3gp, .webm and .MTS clips, which OpenCV decodes, are videos too."""
+    from weakrect.io.sequences import walk_sequences
+
+    for rel in (
+        "normal/a.mp4",
+        "labels/day1/b.MOV",
+        "depth/0001.png",
+        "depth/depth.mp4",
+        "rgb/0001.png",
+        "c.3gp",
+        "d.webm",
+        "e.MTS",
+        ".hidden/f.mp4",
+    ):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes(b"")
+    found = {p.relative_to(tmp_path).as_posix(): kind for p, kind in walk_sequences(tmp_path)}
+    assert found == {
+        "rgb": "frames",
+        "c.3gp": "video",
+        "d.webm": "video",
+        "e.MTS": "video",
+        "normal/a.mp4": "video",
+        "labels/day1/b.MOV": "video",
+    }
 
 
 def test_video_fingerprint_sees_size_mtime_and_content(tmp_path):
@@ -370,6 +438,37 @@ def test_intrinsics_for_another_image_size_are_refused(small_synthetic, tmp_path
     K = np.array([[1500.0, 0, 960], [0, 1500, 540], [0, 0, 1]])
     with pytest.raises(InputError, match="K is for another image size"):
         weakrect.rectify_pair(image, image, K)
+
+
+def test_a_k_at_the_centre_of_another_size_or_orientation_is_refused(small_synthetic, tmp_path, caplog):
+    """A principal point inside the frames but far from their centre, at the centre of a scaled size (a
+    calibration at half the size) or of the frames turned by 90 deg (a phone's upright calibration of a
+    video decoded as its camera wrote it), is refused as a K for another size; far off and fitting no
+    other size, it is warned about; a real camera's K (a few px off the centre) passes."""
+    from weakrect.io.intrinsics import principal_point_outside
+
+    K = small_synthetic["K"]
+    w, h = 320, 240
+    half = np.diag([0.5, 0.5, 1.0]) @ K
+    turned = np.array([[K[1, 1], 0, (h - 1) / 2], [0, K[0, 0], (w - 1) / 2], [0, 0, 1]])
+    assert "at the centre of 160x120 ones (0.5 times their size)" in principal_point_outside(half, (w, h))
+    assert "(the frames turned by 90 deg)" in principal_point_outside(turned, (w, h))
+    kitti = np.array([[718.9, 0, 607.2], [0, 718.9, 185.2], [0, 0, 1]])  # KITTI odometry's camera 2
+    assert principal_point_outside(kitti, (1241, 376)) is None
+    assert principal_point_outside(K, (w, h)) is None
+    runner = CliRunner()
+    fx, fy, cx, cy = half[0, 0], half[1, 1], half[0, 2], half[1, 2]
+    r = runner.invoke(
+        main, ["preprocess", str(small_synthetic["dir"]), str(tmp_path / "ds"), "--intrinsics", f"{fx},{fy},{cx},{cy}"]
+    )
+    assert r.exit_code == 2 and "intrinsics for another image size" in r.output and "160x120" in r.output, r.output
+    assert not (tmp_path / "ds").exists()
+    off = K.copy()
+    off[0, 2] += 0.2 * w  # 20 % off the centre, fitting no other size: warned about, not refused
+    sequence = SimpleNamespace(K=off, name="s", intrinsics_source="cam.txt")
+    with caplog.at_level("WARNING", logger="weakrect"):
+        driver._check_principal_points([driver.SequencePlan(sequence, [], [], 0, (w, h))])
+    assert "lies 20 % from the centre of its 320x240 frames" in caplog.text
 
 
 def test_a_kitti_odometry_sequence_takes_its_cameras_k_from_calib_txt(small_synthetic, tmp_path):

@@ -162,3 +162,30 @@ def test_compare_refuses_a_stats_json_in_other_units(small_synthetic, tmp_path):
     (tmp_path / "old_ds.json").write_text(json.dumps({**old, "input": "dataset"}))  # stored-image pixels
     with pytest.raises(InputError, match="source_px"):
         stats.run_stats(small_synthetic["dir"], tmp_path / "b", tmp_path / "old_ds.json", every=2, num_samples=200)
+
+
+def test_raw_matches_take_the_lens_distortion(distorted, small_synthetic, tmp_path):
+    """``stats --distortion`` on raw frames without ground truth: the matches are undistorted as
+    preprocess --distortion undistorts them, so the measured rotations are the ground truth's (they
+    were the distorted image's, 10-20 % short, without it); a dataset's own comes from its manifest."""
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for p in distorted["raw"].iterdir():
+        if p.name.endswith(".color.png") or p.name == "camera-intrinsics.txt":
+            shutil.copy(p, frames / p.name)
+    truth = stats.compute_stats(small_synthetic["dir"], every=1)
+    plain = stats.compute_stats(frames, every=1)
+    fixed = stats.compute_stats(frames, every=1, distortion=DIST)
+    assert truth["source"] == "raw_gt" and plain["source"] == fixed["source"] == "matches"
+
+    def rot(result):
+        return np.array([p["rotation_deg"] for p in result["pairs"]])
+
+    assert len(rot(fixed)) == len(rot(truth)) >= 4
+    fixed_error, plain_error = np.abs(rot(fixed) - rot(truth)), np.abs(rot(plain) - rot(truth))
+    # measured: 0.005-0.022 deg on four pairs and 0.52 on the first (its matches on the small, blurred
+    # corners), against 0.6-1.7 deg for every pair without --distortion
+    assert np.median(fixed_error) < 0.03 and (fixed_error < 0.05).sum() >= len(fixed_error) - 1
+    assert plain_error.min() > 0.3
+    with pytest.raises(InputError, match="--distortion applies to raw sequences"):
+        stats.compute_stats(distorted["ds"], distortion=DIST)

@@ -71,9 +71,11 @@ def inspect_command(dataset: str, sheet: str | None, num_pairs: int) -> None:
 @click.option(
     "--val-fraction",
     type=click.FloatRange(0.0, 1.0, max_open=True),
-    default=0.1,
+    default=0.0,
     show_default=True,
-    help="Share of sequences listed in val.txt.",
+    help="Share of sequences whose pair folders val.txt lists (at least one when > 0). The authors' train.py "
+    "reads val.txt with its validation loaders, which need depth/ ground truth or sequence folders, not pair "
+    "folders: leave it empty (0) and list your own validation folders there.",
 )
 @click.option("--jpeg-quality", type=click.IntRange(0, 100), default=95, show_default=True)
 def export_command(dataset: str, directory: str, format_: str, val_fraction: float, jpeg_quality: int) -> None:

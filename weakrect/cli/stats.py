@@ -8,7 +8,7 @@ from typing import Any
 import click
 import numpy as np
 
-from ..io.intrinsics import parse_intrinsics_option
+from ..io.intrinsics import parse_distortion_option, parse_intrinsics_option
 from ..stats import run_stats
 from ..stats.measure import skip_note
 from .app import main
@@ -87,6 +87,12 @@ def table(stats: dict[str, Any], compare: dict[str, Any] | None = None) -> str:
     "with --gt-root only needed for pairs that store no K_source.",
 )
 @click.option(
+    "--distortion",
+    default=None,
+    help="k1,k2,p1,p2[,k3] (OpenCV's model) of raw sequences, removed from their matches as preprocess "
+    "--distortion removes it (a dataset's comes from its manifest).",
+)
+@click.option(
     "--compare",
     type=click.Path(path_type=str),
     default=None,
@@ -105,6 +111,7 @@ def stats_command(
     max_flow: float | None,
     max_pairs: int,
     intrinsics: str | None,
+    distortion: str | None,
     compare: str | None,
     label: str | None,
 ) -> None:
@@ -139,6 +146,7 @@ def stats_command(
         max_flow=max_flow,
         max_pairs=max_pairs,
         intrinsics=K,
+        distortion=parse_distortion_option(distortion) if distortion else None,
     )
     cmp = result.pop("_compare")
     click.echo(table(result, cmp))

@@ -11,8 +11,15 @@
 That loader pairs the sorted ``*.jpg`` of a folder two by two and takes the sorted ``*.txt`` as their
 intrinsics, so ids are zero-padded to one width and a pair folder holds no other ``.txt``. A folder
 is the sequence name with ``/`` turned into ``-`` and other unsafe characters into ``_`` (made unique
-with a numeric suffix where two names collide). The train/val split is ``weakrect train``'s: by
-sequence, ranked by name hash (``weakrect.dataset.split``).
+with a numeric suffix where two names collide).
+
+``val.txt`` is empty by default: SC-SfMLearner's ``train.py --folder-type pair`` reads it with its
+validation loaders, not ``PairFolder``: ``ValidationSet`` (``--with-gt``, as its NYU script runs:
+folders of test images with ``depth/``) or ``SequenceFolder`` (folders of consecutive frames with one
+``cam.txt``), neither of which reads pair folders, so the lines to put there are one's own validation
+folders. ``val_fraction`` > 0 lists that share of the sequences' pair folders there instead (for a
+reader of pair folders, such as ``PairFolder(train=False)``), split as ``weakrect train`` splits:
+by sequence, ranked by name hash (``weakrect.dataset.split``).
 """
 
 from __future__ import annotations
@@ -50,7 +57,7 @@ def folder_name(sequence: str, used: set[str]) -> str:
 
 
 def export_sc_depth(
-    dataset: str | os.PathLike, out_dir: str | os.PathLike, val_fraction: float = 0.1, jpeg_quality: int = 95
+    dataset: str | os.PathLike, out_dir: str | os.PathLike, val_fraction: float = 0.0, jpeg_quality: int = 95
 ) -> dict[str, Any]:
     """Write ``dataset`` to ``out_dir`` in the layout above and return the summary also written to
     ``export.json``. ``out_dir`` must not exist or be empty; the layout is built beside it and

@@ -43,6 +43,12 @@ def natural_key(name: str) -> list:
     return [Decimal(part) if i % 2 else part.lower() for i, part in enumerate(parts)]
 
 
+def is_frame_name(name: str) -> bool:
+    """Whether a file's name (its stem) does not mark it as a non-colour image or video (``depth``,
+    ``mask``, ``normal``, ... as a word of it)."""
+    return not _NON_COLOUR.search(Path(name).stem)
+
+
 def is_frame_file(path: Path) -> bool:
     """Whether a file is a colour frame: an image that is not a depth map, mask or similar."""
     return path.suffix.lower() in FRAME_EXTS and not _NON_COLOUR.search(path.stem)

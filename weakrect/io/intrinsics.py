@@ -63,17 +63,48 @@ def check_intrinsics(K: np.ndarray, origin: str) -> np.ndarray:
     return K
 
 
-def principal_point_outside(K: np.ndarray, size: tuple[int, int]) -> str | None:
-    """What is wrong with K for frames of ``size`` (width, height) when its principal point lies
-    outside them (a K for another image size: a phone's full-resolution calibration for downsized
-    frames, say, which would give every pair the wrong geometry); None when it lies inside."""
+# A principal point this far from the frames' centre (a share of the width or height) is suspect;
+# one that far off which lies within FITS_OTHER_SIZE of another size's centre is that size's K.
+OFF_CENTRE = 0.10
+FITS_OTHER_SIZE = 0.03
+_OTHER_SCALES = (0.25, 1 / 3, 0.5, 2 / 3, 1.5, 2.0, 3.0, 4.0)
+
+
+def off_centre(K: np.ndarray, size: tuple[int, int]) -> float:
+    """How far K's principal point lies from the centre of frames of ``size`` (width, height), as the
+    larger share of the width or height (0 at the centre, 0.5 at an edge)."""
     w, h = size
-    if 0 <= K[0, 2] < w and 0 <= K[1, 2] < h:
+    return max(abs(K[0, 2] - (w - 1) / 2) / w, abs(K[1, 2] - (h - 1) / 2) / h)
+
+
+def principal_point_outside(K: np.ndarray, size: tuple[int, int]) -> str | None:
+    """What is wrong with K for frames of ``size`` (width, height) when it is a K for another image
+    size, which would give every pair the wrong geometry: its principal point lies outside the frames
+    (a phone's full-resolution calibration for downsized frames, say), or far from their centre
+    (more than ``OFF_CENTRE``) and at the centre of the frames turned by 90 deg (a calibration of a
+    phone's upright frames for a video decoded as the sensor wrote it) or of a scaled size (a
+    calibration at half the size, say). None otherwise (:func:`off_centre` tells how far off)."""
+    w, h = size
+    if not (0 <= K[0, 2] < w and 0 <= K[1, 2] < h):
+        return f"principal point ({K[0, 2]:g}, {K[1, 2]:g}) outside the {w}x{h} frames"
+    if off_centre(K, size) <= OFF_CENTRE:
         return None
-    return f"principal point ({K[0, 2]:g}, {K[1, 2]:g}) outside the {w}x{h} frames"
+    others = [((h, w), "the frames turned by 90 deg")] + [
+        ((round(w * s), round(h * s)), f"{s:.3g} times their size") for s in _OTHER_SCALES
+    ]
+    for (ow, oh), what in others:
+        if off_centre(K, (ow, oh)) <= FITS_OTHER_SIZE:
+            return (
+                f"principal point ({K[0, 2]:g}, {K[1, 2]:g}) {100 * off_centre(K, size):.0f} % from the centre "
+                f"of the {w}x{h} frames, at the centre of {ow}x{oh} ones ({what})"
+            )
+    return None
 
 
-SCALE_K_HINT = "scale K to the frames' size (fx, cx by the width ratio, fy, cy by the height ratio)"
+SCALE_K_HINT = (
+    "scale K to the frames' size (fx, cx by the width ratio, fy, cy by the height ratio); a video is "
+    "decoded as its camera wrote it, not turned by its rotation metadata, so its K is that of those frames"
+)
 
 
 def parse_intrinsics_option(value: str) -> np.ndarray:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .frames import FRAME_EXTS, NON_COLOUR_DIRS, frame_names, is_frame_file, natural_key
+from .frames import FRAME_EXTS, NON_COLOUR_DIRS, frame_names, is_frame_file, is_frame_name, natural_key
 from .intrinsics import find_intrinsics_file, kitti_calib_for, load_intrinsics_file, read_kitti_calib
 from .video import VIDEO_EXTS, is_video_file
 
@@ -56,13 +56,29 @@ def sequence_name(path: Path, root: Path | None) -> str:
 
 def walk_sequences(root: Path) -> list[tuple[Path, str]]:
     """(path, kind) of every sequence below root, frame folders and video files, sorted (not
-    validated: :func:`discover_sequences` validates them)."""
+    validated: :func:`discover_sequences` validates them). The images of non-colour folders
+    (``depth/``, ``mask/``, ``normal/``, ...) are never frames, but a video in one (``normal/clip.mp4``:
+    a phone user's folder of clips at normal speed) is a sequence, unless its own name says it is not
+    colour (``depth.mp4``)."""
     found: list[tuple[Path, str]] = []
     for here, filenames in walk_folders(root):
         if any(is_frame_file(here / f) for f in filenames):
             found.append((here, "frames"))
         found += [(here / f, "video") for f in filenames if is_video_file(here / f)]
+    for here, filenames in _non_colour_folders(root):
+        found += [(here / f, "video") for f in filenames if is_video_file(here / f) and is_frame_name(f)]
     return found
+
+
+def _non_colour_folders(root: Path) -> Iterator[tuple[Path, list[str]]]:
+    """``(folder, file names)`` of every non-hidden folder below ``root`` that :func:`walk_folders`
+    skips as non-colour, and of the folders below them."""
+    for here, _ in walk_folders(root):
+        for child in sorted(here.iterdir(), key=lambda p: natural_key(p.name)) if here.is_dir() else []:
+            if child.is_dir() and not child.name.startswith(".") and NON_COLOUR_DIRS.match(child.name):
+                for dirpath, dirnames, filenames in os.walk(child, followlinks=True):
+                    dirnames[:] = sorted((d for d in dirnames if not d.startswith(".")), key=natural_key)
+                    yield Path(dirpath), sorted(filenames, key=natural_key)
 
 
 def discover_sequences(

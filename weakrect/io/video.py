@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -19,8 +20,11 @@ from ..errors import InputError
 from . import atomic
 from .frames import check_frame_size
 
-VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".m4v"}
+# what OpenCV's FFmpeg backend decodes that phones, cameras and screen recorders write
+VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".m4v", ".3gp", ".webm", ".mts", ".m2ts", ".mpg", ".mpeg"}
 FINGERPRINT_CHUNK = 1 << 20  # bytes hashed at each end of a video for its fingerprint
+
+log = logging.getLogger("weakrect")
 
 
 def is_video_file(path: Path) -> bool:
@@ -32,31 +36,62 @@ def video_frame_name(index: int) -> str:
     return f"{index:06d}"
 
 
-def _scan_video(path: Path, every: int) -> Iterator[tuple[int, np.ndarray | None]]:
+# reads that fail in a row before a video is taken to have ended (a damaged stretch decodes again
+# after it; a truncated file never does)
+MAX_FAILED_READS = 32
+
+
+def _scan_video(path: Path, every: int, unreadable: list[int] | None = None) -> Iterator[tuple[int, np.ndarray | None]]:
     """``(index, rgb)`` for every ``every``-th frame of a video and ``(index, None)`` for each frame in
-    between (grabbed, not decoded to colour), to the video's end. InputError if it cannot be opened."""
+    between (grabbed, not decoded to colour), to the video's end. InputError if it cannot be opened.
+
+    A frame that cannot be read is skipped and the scan goes on (OpenCV decodes the frames after a
+    damaged one), to the frame count the container gives, or until ``MAX_FAILED_READS`` reads fail
+    in a row; a warning names the video and the frames it skipped, and the frames it says it holds
+    but that never decoded (a truncated file). ``unreadable`` receives the skipped key frames'
+    indices (those a multiple of ``every``) once the scan ends."""
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise InputError(f"video {path}: cannot be opened or decoded")
     # the stream as stored, as frames are decoded with their EXIF orientation ignored: OpenCV would
     # turn a phone's portrait video by its rotation metadata, away from the sensor frame K belongs to
     cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 0)
-    index = 0
+    expected = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0), 0)
+    index, last_read, failed, in_a_row = 0, -1, [], 0
     try:
         while True:
             if index % every == 0:
                 ok, frame = cap.read()
-                if not ok:
-                    break
-                code = cv2.COLOR_BGR2RGB if frame.ndim == 3 else cv2.COLOR_GRAY2RGB
-                yield index, cv2.cvtColor(frame, code)
-            elif not cap.grab():
-                break
             else:
-                yield index, None
+                ok, frame = cap.grab(), None
+            if not ok:
+                in_a_row += 1
+                if index >= expected or in_a_row >= MAX_FAILED_READS:
+                    break
+                failed.append(index)
+                index += 1
+                continue
+            in_a_row, last_read = 0, index
+            if frame is not None:
+                code = cv2.COLOR_BGR2RGB if frame.ndim == 3 else cv2.COLOR_GRAY2RGB
+                frame = cv2.cvtColor(frame, code)
+            yield index, frame
             index += 1
     finally:
         cap.release()
+    skipped = [i for i in failed if i < last_read]
+    if unreadable is not None:
+        unreadable.extend(i for i in skipped if i % every == 0)
+    if skipped:
+        shown = ", ".join(str(i) for i in skipped[:10]) + (" ..." if len(skipped) > 10 else "")
+        log.warning("video %s: %d unreadable frame(s) skipped: %s", path, len(skipped), shown)
+    if expected > last_read + 1 and failed and failed[-1] > last_read:
+        log.warning(
+            "video %s: decoding ended at frame %d of the %d its container gives (a truncated or damaged file?)",
+            path,
+            last_read + 1,
+            expected,
+        )
 
 
 def iter_video_frames(path: Path, every: int) -> Iterator[tuple[int, np.ndarray]]:
@@ -147,8 +182,8 @@ def cache_key_frames(
         if cache.is_dir():  # another video's or another every's frames, or an unfinished decode
             shutil.rmtree(cache)
         cache.mkdir(parents=True, exist_ok=True)
-        names, count = [], 0
-        for index, frame in _scan_video(video, every):
+        names, count, unreadable = [], 0, []
+        for index, frame in _scan_video(video, every, unreadable):
             count = index + 1
             if frame is None:
                 continue
@@ -162,12 +197,26 @@ def cache_key_frames(
             names.append(name)
             if on_frame is not None:
                 on_frame(count)
-        info = {"video": fingerprint, "every": every, "names": names, "num_frames": count}
+        info = {
+            "video": fingerprint,
+            "every": every,
+            "names": names,
+            "num_frames": count,
+            "unreadable": [video_frame_name(i) for i in unreadable],
+        }
         atomic.write_json(done, info, indent=None)
     if record is not None:
         record.parent.mkdir(parents=True, exist_ok=True)
         atomic.write_json(record, info, indent=None)
     return list(info["names"]), int(info["num_frames"])
+
+
+def recorded_unreadable(record: Path) -> list[str]:
+    """The key frames that :func:`cache_key_frames` could not decode, as its ``record`` keeps them."""
+    try:
+        return [str(n) for n in json.loads(record.read_text()).get("unreadable", [])]
+    except (OSError, ValueError, AttributeError, TypeError):
+        return []
 
 
 def cached_frame_path(cache: Path, name: str) -> Path:

@@ -22,7 +22,7 @@ import os
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,7 @@ from ..dataset.manifest import write_manifest
 from ..errors import InputError, WeakrectError
 from ..io import video
 from ..io.frames import check_frame_size, image_size_from_header
-from ..io.intrinsics import SCALE_K_HINT, principal_point_outside
+from ..io.intrinsics import OFF_CENTRE, SCALE_K_HINT, off_centre, principal_point_outside
 from ..io.sequences import Sequence, discover_sequences
 from . import graph, output
 from .backends import run_tasks
@@ -66,6 +66,7 @@ class SequencePlan:
     num_frames: int
     image_size: tuple[int, int] | None
     skipped: str | None = None
+    unreadable: list[str] = field(default_factory=list)  # a video's key frames that did not decode
     graph: dict[str, Any] | None = None  # --rotations graph: what the averaging placed (manifest)
 
 
@@ -117,6 +118,18 @@ def _check_principal_points(plans: list[SequencePlan]) -> None:
         problem = None if plan.image_size is None else principal_point_outside(plan.sequence.K, plan.image_size)
         if problem:
             bad.append(f"{plan.sequence.name}: {problem} (K from {plan.sequence.intrinsics_source})")
+        elif plan.image_size is not None and off_centre(plan.sequence.K, plan.image_size) > OFF_CENTRE:
+            K = plan.sequence.K
+            log.warning(
+                "sequence %r: the principal point (%g, %g) lies %.0f %% from the centre of its %dx%d frames "
+                "(K from %s): if K is for another image size or orientation, every pair's rotation is wrong",
+                plan.sequence.name,
+                K[0, 2],
+                K[1, 2],
+                100 * off_centre(K, plan.image_size),
+                *plan.image_size,
+                plan.sequence.intrinsics_source,
+            )
     if bad:
         raise InputError(
             f"{len(bad)} sequence(s) have intrinsics for another image size:\n  "
@@ -148,6 +161,7 @@ def _cache_video(plan: SequencePlan, every: int, out: Path, progress: Callable[.
     plan.key_names = names
     plan.key_paths = [video.cached_frame_path(cache, n) for n in names]
     plan.num_frames = count
+    plan.unreadable = video.recorded_unreadable(record)
 
 
 def _frames_fingerprint(sequence: Sequence) -> str:

@@ -41,7 +41,7 @@ def build_manifest(
     by_gap: dict[int, Counter] = {}
     for plan in plans:
         name = plan.sequence.name
-        rejected, corrupt = Counter(), set()
+        rejected, corrupt = Counter(), set(getattr(plan, "unreadable", []))
         cand = kept = 0
         for rel in seq_units[name]:
             r = by_shard[rel]

@@ -347,15 +347,19 @@ def _match_one(
     mcfg: MatchingConfig,
     pcfg: PoseConfig,
     K_source: np.ndarray | None = None,
+    distortion: np.ndarray | None = None,
 ) -> PairStats | None:
     """Matched inliers' flows of one pair, in the images' pixels, or in source pixels when the images
-    are stored ones made from frames with intrinsics ``K_source``."""
+    are stored ones made from frames with intrinsics ``K_source``; ``distortion`` (OpenCV's k1, k2, p1,
+    p2[, k3]) is removed from the matched points first, as ``preprocess --distortion`` removes it."""
     g0, g1 = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (img0, img1))
     a, b = extract_features(g0, mcfg), extract_features(g1, mcfg)
     m = match_pair(a, b, mcfg)
     if len(m) < 8:
         return None
     p0, p1 = a.points[m[:, 0]].astype(np.float64), b.points[m[:, 1]].astype(np.float64)
+    if distortion is not None:
+        p0, p1 = undistort_points(p0, K, distortion), undistort_points(p1, K, distortion)
     pose = estimate_pose(p0, p1, K, (g0.shape[1], g0.shape[0]), pcfg, seed=seed)
     if pose is None or pose.num_inliers == 0:
         return None
@@ -393,12 +397,18 @@ def dataset_match_pairs(dataset: Path, seed: int, max_pairs: int = 0) -> Iterato
 
 
 def raw_match_pairs(
-    root: Path, every: int, seed: int, max_pairs: int = 0, intrinsics: np.ndarray | None = None
+    root: Path,
+    every: int,
+    seed: int,
+    max_pairs: int = 0,
+    intrinsics: np.ndarray | None = None,
+    distortion: np.ndarray | None = None,
 ) -> Iterator[PairStats | SkippedPair]:
-    """Raw sequences without ground truth (frame folders or videos): adjacent key frames, matched."""
+    """Raw sequences without ground truth (frame folders or videos): adjacent key frames, matched
+    (their points undistorted by ``distortion``, as ``preprocess --distortion`` does)."""
     mcfg, pcfg = MatchingConfig(), PoseConfig()
     k = 0
-    for s in discover_sequences(root, intrinsics):
+    for s in discover_sequences(root, intrinsics, distortion):
         previous = None
         for name, image in _key_frames(s, every):
             if previous is not None:
@@ -408,7 +418,9 @@ def raw_match_pairs(
                 if previous[1] is None or image is None:
                     yield SkippedPair(s.name, previous[0], name, "unreadable")
                 else:
-                    ps = _match_one(previous[1], image, s.K, s.name, previous[0], name, seed + k, mcfg, pcfg)
+                    ps = _match_one(
+                        previous[1], image, s.K, s.name, previous[0], name, seed + k, mcfg, pcfg, None, s.distortion
+                    )
                     yield ps or SkippedPair(s.name, previous[0], name, "unmatched")
             previous = (name, image)
 
@@ -451,8 +463,11 @@ def compute_stats(
     max_pairs: int = 0,
     intrinsics: np.ndarray | None = None,
     progress: Callable[[PairStats], None] | None = None,
+    distortion: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Detect the source kind, measure every pair, and return the ``stats.json`` content."""
+    """Detect the source kind, measure every pair, and return the ``stats.json`` content.
+    ``distortion``: raw sequences' lens distortion, removed from their matches (a dataset's pairs are
+    undistorted already; its manifest's is applied where it is needed)."""
     src = Path(source_path)
     if every < 1:
         raise InputError("--every must be >= 1")
@@ -487,7 +502,12 @@ def compute_stats(
             it = raw_gt_pairs(gts, every, num_samples, seed)
         else:
             kind = "matches"
-            it = raw_match_pairs(src, every, seed, max_pairs, intrinsics)
+            it = raw_match_pairs(src, every, seed, max_pairs, intrinsics, distortion)
+    if distortion is not None and not (input_kind == "raw" and kind == "matches"):
+        raise InputError(
+            "--distortion applies to raw sequences measured on their matches; a dataset's pairs are "
+            "undistorted with its own (its manifest's), and ground truth needs none"
+        )
     pairs: list[PairStats] = []
     skipped: list[SkippedPair] = []
     for ps in it:
