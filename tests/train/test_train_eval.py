@@ -239,6 +239,8 @@ def test_files_that_are_not_checkpoints_are_bad_input(tmp_path):
             load_torchvision_state(path)
     with pytest.raises(InputError, match="save the model's state_dict"):
         load_checkpoint(module)
+    with pytest.raises(InputError, match="it is not a file torch.save wrote"):
+        load_torchvision_state(text)
     frames = tmp_path / "frames"
     (frames / "color").mkdir(parents=True)
     (frames / "depth").mkdir()

@@ -291,8 +291,41 @@ def test_pretrained_resnet18_weights_load_into_both_encoders(tmp_path):
         atol=1e-4,
     )
     torch.save({"not": torch.zeros(1)}, tmp_path / "other.pth")
-    with pytest.raises(InputError):
+    with pytest.raises(InputError, match="no conv1.weight beside bn1 and layer1 under any prefix"):
         load_torchvision_state(tmp_path / "other.pth")
+    # the ResNet of other trainers' files: DataParallel's module. prefix under "model", SC-Depth's depth
+    # network (its encoder's torchvision ResNet under encoder.encoder., beside its decoder), a weakrect
+    # run's model.pt (the depth encoder's: a single image's ResNet)
+    wrapped = {
+        "model.pth": {"model": {f"module.{k}": v for k, v in state.items()}, "epoch": 3},
+        "dispnet.pth": {"state_dict": {**{f"encoder.encoder.{k}": v for k, v in state.items()}, "decoder.w": w3}},
+        "weakrect.pt": {
+            "weights": {
+                **{f"depth_net.encoder.{k}": v for k, v in state.items()},
+                **{f"pose_net.encoder.{k}": v + 1 for k, v in state.items()},
+                "pose_net.encoder.conv1.weight": torch.zeros(64, 6, 7, 7),  # two images: not this one
+            },
+            "step": 1,
+        },
+    }
+    for name, content in wrapped.items():
+        torch.save(content, tmp_path / name)
+        got = load_torchvision_state(tmp_path / name)
+        assert set(got) == set(state) and all(torch.equal(got[k], state[k]) for k in state), name
+
+
+def test_eval_warns_when_the_ground_truth_is_read_in_other_units(synth, trained, caplog):
+    """Depth read at the wrong scale (here mm as 333 per metre: three times too far) leaves most of it
+    beyond the protocol's cap, where the metrics silently ignore it: eval says what share it scored
+    and warns below half."""
+    run = trained[0]
+    right = evaluate(run, synth["frames"], stride=9)
+    assert right["gt_in_range"] > 0.95 and "depth pixels lie in" not in caplog.text
+    with caplog.at_level("WARNING", logger="weakrect"):
+        wrong = evaluate(run, synth["frames"], stride=9, depth_scale=333.0)
+    assert wrong["gt_in_range"] < 0.5
+    shown = f"only {100 * wrong['gt_in_range']:.0f} % of the ground truth's depth pixels lie in (0.1, 10) m"
+    assert shown in caplog.text
 
 
 def test_train_and_eval_commands(synth, trained, tmp_path):

@@ -165,9 +165,13 @@ class OptimConfig:
     SECTION: ClassVar[str] = "optim"
 
     lr: float = setting(1e-4, "Adam learning rate.")
-    steps: int | None = setting(None, "Total optimiser steps (default: from --epochs).")
+    steps: int | None = setting(
+        None, "Total optimiser steps (default: the recipe's length: sc-v2-arn 100,000 steps, sc-pairs 50 epochs)."
+    )
     epochs: int | None = setting(
-        None, f"Passes over the training pairs (default: {DEFAULT_EPOCHS}, unless --steps is given)."
+        None,
+        f"Passes over the training pairs (default: the recipe's length, as --steps; {DEFAULT_EPOCHS} where "
+        "no recipe sets one, as in the Python API's bare TrainConfig).",
     )
     seed: int = setting(0, "Seed of initialisation, sampling and augmentation.")
 

@@ -10,7 +10,7 @@ baseline a trained model must beat.
 Protocols (``PROTOCOLS``): ``nyu``, SC-Depth's NYUv2 test (depth PNGs at 5000 units per metre,
 0.1-10 m, the Eigen crop rows 45:471, columns 41:601 of the 480x640 frame, scaled to other sizes);
 ``7scenes`` (depth PNGs in millimetres, 0.1-10 m, the whole frame); ``kitti``, the Eigen split as
-SC-Depth and monodepth2 score it (projected LiDAR depth as KITTI's PNGs at 256 per metre, 0 where
+SC-SfMLearner's eval_depth.py and monodepth2 score it (projected LiDAR depth as KITTI's PNGs at 256 per metre, 0 where
 there is none, 0.001-80 m, Garg's crop: rows 153:371, columns 44:1197 of 375x1242).
 
 Frames: a 7-Scenes sequence folder (``*.color.jpg`` or ``*.color.png`` beside ``*.depth.png``) or a
@@ -22,6 +22,7 @@ invalid (``weakrect.io.depth``).
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -54,6 +55,10 @@ from .trainer import (
     resolve_device,
 )
 
+log = logging.getLogger("weakrect")
+
+# below this share of the ground truth's depth pixels in (min_depth, max_depth), eval warns of units
+GT_IN_RANGE_WARNING = 0.5
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "log10", "a1", "a2", "a3")
 
 
@@ -225,10 +230,14 @@ def evaluate(
         raise InputError("need 0 <= --min-depth < --max-depth")
     predictor = DepthPredictor(run_or_checkpoint, device, precision)
     model_rows, constant_rows, correlations = [], [], []
+    measured = in_range = 0  # ground-truth pixels with a depth (inside the crop), and those scored
     for frame in find_frames(frames)[::stride]:
         rgb = read_frame_strict(frame.color)
         gt = read_depth(frame.depth, depth_scale)
         mask = crop_mask(gt.shape, spec.crop)
+        has_depth = np.isfinite(gt) & (gt > 0) & (True if mask is None else mask)
+        measured += int(has_depth.sum())
+        in_range += int((has_depth & (gt > min_depth) & (gt < max_depth)).sum())
         # scored at the ground truth's own size (as monodepth2 and SC-Depth do): shrinking a sparse
         # LiDAR map to the image's size would drop most of its points
         pred = predictor(rgb, gt.shape)
@@ -249,9 +258,22 @@ def evaluate(
         min_depth=min_depth,
         max_depth=max_depth,
         constant_depth=mean_metrics(constant_rows),
+        # the share of the ground truth's depth pixels that were scored: most of them outside
+        # (min_depth, max_depth) says the depth was read in the wrong units
+        gt_in_range=in_range / measured if measured else None,
     )
     if result["num_images"] == 0:
         raise InputError(f"no frame of {frames} has ground-truth depth in ({min_depth}, {max_depth}) m")
+    if result["gt_in_range"] is not None and result["gt_in_range"] < GT_IN_RANGE_WARNING:
+        log.warning(
+            "only %.0f %% of the ground truth's depth pixels lie in (%g, %g) m as read at %g per metre "
+            "(--protocol %s): the wrong protocol or --depth-scale? The metrics are over those pixels alone",
+            100 * result["gt_in_range"],
+            min_depth,
+            max_depth,
+            depth_scale,
+            protocol,
+        )
     if pairs is not None:
         result["motion"] = motion_agreement(predictor.path, pairs, device=device)
     if out is not None:

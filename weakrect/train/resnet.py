@@ -7,6 +7,7 @@ torchvision's ``resnet18`` so that an ImageNet state dict saved from torchvision
 
 from __future__ import annotations
 
+import logging
 import os
 from typing import Any
 
@@ -14,6 +15,8 @@ import torch
 from torch import nn
 
 from ..errors import InputError
+
+log = logging.getLogger("weakrect")
 
 # Channels of the five feature maps the encoder returns (strides 2, 4, 8, 16, 32).
 ENCODER_CHANNELS = (64, 64, 128, 256, 512)
@@ -90,6 +93,16 @@ class ResNet18Encoder(nn.Module):
         return [f0, f1, f2, f3, f4]
 
 
+def _looks_saved_by_torch(path: str | os.PathLike) -> bool:
+    """Whether a file starts as torch.save writes: a zip archive, or (before torch 1.6) a pickle."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError:
+        return True  # unreadable: the error itself says why
+    return head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"
+
+
 def read_torch_file(path: str | os.PathLike, what: str) -> Any:
     """``torch.load`` of tensors and plain containers only (``weights_only``: a file cannot run code);
     InputError naming ``what`` when the file is missing or is something else: text, a truncated
@@ -99,18 +112,42 @@ def read_torch_file(path: str | os.PathLike, what: str) -> Any:
     except Exception as exc:  # torch raises what its unpickler meets: UnpicklingError, KeyError, ...
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         hint = ""
-        if "weights_only" in str(exc) or "Weights only load failed" in str(exc):
+        if not _looks_saved_by_torch(path):
+            hint = "; it is not a file torch.save wrote"
+        elif "weights_only" in str(exc) or "Weights only load failed" in str(exc):
             hint = "; it pickles objects, not only tensors: save the model's state_dict() instead"
         raise InputError(f"cannot read {what} {path} ({type(exc).__name__}: {first[:200]}){hint}") from exc
 
 
+# where trainers keep a state dict in the file they save ({"state_dict": ...}: Lightning and many
+# others; {"model": ...}; a weakrect run's model.pt: {"weights": ...})
+_STATE_KEYS = ("state_dict", "model", "weights")
+
+
 def load_torchvision_state(path: str | os.PathLike) -> dict[str, torch.Tensor]:
-    """Read a torchvision ``resnet18`` state dict (a bare state dict, or one under "state_dict")."""
+    """Read a torchvision ``resnet18`` state dict: a bare one, one under "state_dict", "model" or
+    "weights", and one whose ResNet keys carry a prefix (``module.`` of DataParallel, the
+    ``encoder.encoder.`` of SC-Depth's depth network, ``depth_net.encoder.`` of a weakrect run): of the
+    prefixes under which a whole ResNet stem lies, one with a 3-channel conv1 (a single image's, not a
+    pose network's) and then the shortest is taken, and said in the log."""
     state = read_torch_file(path, "pretrained weights")
-    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
-        state = state["state_dict"]
-    if not isinstance(state, dict) or "conv1.weight" not in state:
-        raise InputError(f"{path} is not a ResNet-18 state dict in torchvision's format (no conv1.weight)")
+    for key in _STATE_KEYS:
+        if isinstance(state, dict) and "conv1.weight" not in state and isinstance(state.get(key), dict):
+            state = state[key]
+    if not isinstance(state, dict):
+        raise InputError(f"{path} is not a ResNet-18 state dict in torchvision's format (not a dict of tensors)")
+    stems = [k[: -len("conv1.weight")] for k in state if isinstance(k, str) and k.endswith("conv1.weight")]
+    stems = [p for p in stems if f"{p}bn1.weight" in state and f"{p}layer1.0.conv1.weight" in state]
+    if not stems:
+        raise InputError(
+            f"{path} is not a ResNet-18 state dict in torchvision's format: no conv1.weight beside bn1 and "
+            f"layer1 under any prefix (its first keys: {', '.join(map(str, list(state)[:4]))})"
+        )
+    # a single image's ResNet first (a pose network's takes two), then the outermost, then file order
+    prefix = min(stems, key=lambda p: (getattr(state[f"{p}conv1.weight"], "shape", (0, 0))[1:2] != (3,), len(p)))
+    if prefix:
+        log.info("pretrained weights: the ResNet-18 under %r in %s", prefix, path)
+        state = {k[len(prefix) :]: v for k, v in state.items() if isinstance(k, str) and k.startswith(prefix)}
     return state
 
 
