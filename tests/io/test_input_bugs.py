@@ -226,9 +226,19 @@ def test_another_video_at_the_same_path_is_not_taken_for_the_old_one(clip, small
     # the same path, the same size of frames and number of them, other content (the frames reversed)
     images = [cv2.imread(str(p)) for p in sorted(small_synthetic["dir"].glob("*.color.png"))][::-1]
     _write_video(clip, images)
-    with pytest.raises(ConfigError, match="--overwrite"):
+    with pytest.raises(ConfigError, match="--overwrite") as refused:
+        preprocess(clip, out, _fast())
+    assert f"sequence {clip.name}: its video changed" in str(refused.value)
+    preprocess(clip, out, _fast(), overwrite=True)
+    # the same bytes copied again (a new modification time): refused, saying that only the time changed
+    os.utime(clip, ns=(clip.stat().st_atime_ns, clip.stat().st_mtime_ns + 10**9))
+    with pytest.raises(ConfigError, match="its video's modification time only"):
         preprocess(clip, out, _fast())
     preprocess(clip, out, _fast(), overwrite=True)
+    # another setting: named, with both values
+    other = PreprocessConfig.from_dict({**FAST, "matching": {"ratio": 0.7}})
+    with pytest.raises(ConfigError, match=r"matching\.ratio 0\.8 -> 0\.7"):
+        preprocess(clip, out, other)
     fresh = tmp_path / "fresh"
     preprocess(clip, fresh, _fast())
     assert pairs_of(out) == pairs_of(fresh) != first  # the new video's pairs, none of the old one's
@@ -248,8 +258,9 @@ def test_frames_replaced_under_the_same_names_are_not_taken_for_the_old_ones(sma
     data = [(seq / n).read_bytes() for n in names]
     for name, content in zip(names, data[::-1]):
         (seq / name).write_bytes(content)
-    with pytest.raises(ConfigError, match="--overwrite"):
+    with pytest.raises(ConfigError, match="--overwrite") as refused:
         preprocess(seq, out, _fast())
+    assert "sequence seq: its frames on disk" in str(refused.value)
     preprocess(seq, out, _fast(), overwrite=True)
     assert pairs_of(out) != first
 

@@ -372,8 +372,9 @@ def preprocess(
     config.validate()
     out = Path(output_path)
     plans = plan_sequences(discover_sequences(input_path, intrinsics, distortion), config.sampling.every)
-    fp = fingerprint(_identity(plans, config))
-    lock = output.prepare_output(out, fp, overwrite, __version__)  # OUTPUT's lock, held until the run ends
+    identity = _identity(plans, config)
+    fp = fingerprint(identity)
+    lock = output.prepare_output(out, fp, overwrite, __version__, identity)  # OUTPUT's lock, held until the run ends
     try:
         return _run(out, plans, config, fp, intrinsics, distortion, overwrite, progress, preset, input_path)
     finally:

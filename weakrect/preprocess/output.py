@@ -22,6 +22,7 @@ import shutil
 import socket
 import sys
 from pathlib import Path
+from typing import Any
 
 from ..dataset import shards
 from ..dataset.manifest import MANIFEST
@@ -105,10 +106,14 @@ def acquire_lock(out: Path) -> RunLock:
     return RunLock(path, fd)
 
 
-def prepare_output(out: Path, fp: str, overwrite: bool, version: str) -> RunLock:
+def prepare_output(
+    out: Path, fp: str, overwrite: bool, version: str, identity: dict[str, Any] | None = None
+) -> RunLock:
     """Claim OUTPUT for the run with fingerprint ``fp`` and return its lock, held until the run ends
     (OutputBusyError while another run holds it): refuse another configuration's dataset unless
-    ``overwrite`` (then clear it), refuse a foreign non-empty folder, and drop partial files."""
+    ``overwrite`` (then clear it), refuse a foreign non-empty folder, and drop partial files.
+    ``identity`` (what ``fp`` is the fingerprint of) is kept in the run file, so that a later
+    refusal can say what changed (:func:`identity_changes`)."""
     run_file = out / RUN_FILE
     if out.exists() and not out.is_dir():
         raise InputError(f"output {out} exists and is not a folder")
@@ -126,11 +131,14 @@ def prepare_output(out: Path, fp: str, overwrite: bool, version: str) -> RunLock
     out.mkdir(parents=True, exist_ok=True)
     lock = acquire_lock(out)
     try:
-        previous = json.loads(run_file.read_text()).get("fingerprint") if run_file.is_file() else None
+        recorded = json.loads(run_file.read_text()) if run_file.is_file() else {}
+        previous = recorded.get("fingerprint")
         if previous != fp and (run_file.is_file() or (out / MANIFEST).is_file()) and not overwrite:
+            changes = identity_changes(recorded.get("identity"), identity) if identity is not None else []
+            what = f" ({'; '.join(changes[:6])}{' ...' if len(changes) > 6 else ''})" if changes else ""
             raise OutputMismatchError(
                 f"output {out} holds a dataset made with a different configuration or input (or by another "
-                f"weakrect version); pass --overwrite to replace it, or choose another OUTPUT"
+                f"weakrect version){what}; pass --overwrite to replace it, or choose another OUTPUT"
             )
         if previous != fp:
             for path in [*ours, out / STATE_DIR / "videos"]:
@@ -141,12 +149,62 @@ def prepare_output(out: Path, fp: str, overwrite: bool, version: str) -> RunLock
         shard_dir = out / shards.SHARD_DIR
         for partial in shard_dir.glob("*" + shards.PARTIAL_SUFFIX) if shard_dir.is_dir() else []:
             partial.unlink()
-        if not run_file.is_file():
-            atomic.write_json(run_file, {"fingerprint": fp, "weakrect": version})
+        if not run_file.is_file() or (identity is not None and "identity" not in recorded):
+            atomic.write_json(
+                run_file, {"fingerprint": fp, "weakrect": version, **({"identity": identity} if identity else {})}
+            )
     except BaseException:
         lock.release()
         raise
     return lock
+
+
+def identity_changes(old: dict[str, Any] | None, new: dict[str, Any]) -> list[str]:
+    """What differs between a run's recorded identity and this one's, in words (empty when the old
+    one was not recorded): the format or version, each changed setting, and each sequence added,
+    gone or changed (its frames, K, distortion, path, or its video: content, or only its
+    modification time)."""
+    if not isinstance(old, dict):
+        return []
+    changes = [
+        f"{key} {old.get(key)} -> {new.get(key)}"
+        for key in ("format_version", "weakrect_version")
+        if old.get(key) != new.get(key)
+    ]
+
+    def flat(values: Any, prefix: str = "") -> dict[str, Any]:
+        if not isinstance(values, dict):
+            return {prefix.rstrip("."): values}
+        return {k: v for key, value in values.items() for k, v in flat(value, f"{prefix}{key}.").items()}
+
+    before, after = flat(old.get("config") or {}), flat(new.get("config") or {})
+    changes += [
+        f"{k} {before.get(k)!r} -> {after.get(k)!r}"
+        for k in sorted(set(before) | set(after))
+        if before.get(k) != after.get(k)
+    ]
+    was = {s["name"]: s for s in old.get("sequences") or [] if isinstance(s, dict) and "name" in s}
+    now = {s["name"]: s for s in new.get("sequences") or []}
+    changes += [f"sequence {n} is new" for n in now if n not in was]
+    changes += [f"sequence {n} is gone" for n in was if n not in now]
+    for name in (n for n in now if n in was):
+        a, b = was[name], now[name]
+        if a.get("video") != b.get("video"):
+            va, vb = a.get("video") or {}, b.get("video") or {}
+            same_content = {k: v for k, v in va.items() if k != "mtime_ns"} == {
+                k: v for k, v in vb.items() if k != "mtime_ns"
+            }
+            changes.append(
+                f"sequence {name}: its video's modification time only (same size and content hash)"
+                if same_content
+                else f"sequence {name}: its video changed"
+            )
+        fields = [k for k in ("path", "kind", "frames", "frame_files", "K", "distortion") if a.get(k) != b.get(k)]
+        if fields:
+            changes.append(
+                f"sequence {name}: its {', '.join('frames on disk' if f == 'frame_files' else f for f in fields)}"
+            )
+    return changes
 
 
 def _shard_stem(sequence: str) -> str:
