@@ -105,6 +105,15 @@ def test_hints_name_the_setting_that_fixes_the_dominant_reason():
     # too little translation: key frames further apart
     (hint,) = hints(_totals(100, {"low_parallax": 70}, {}), config, [(640, 480)])
     assert "--every 20" in hint
+    # portrait and landscape clips at one stored size: the size of the frames that lost their pairs,
+    # and that one run stores one size
+    (hint,) = hints(
+        _totals(60, {"aspect_distorted": 30}, {}),
+        PreprocessConfig.from_dict({"rectify": {"width": 448}}),
+        [(360, 640), (426, 240)],
+    )
+    assert "(frames are 360x640)" in hint and "--width 128 --height 256" in hint
+    assert "the other sequences' frames (426x240) have another aspect" in hint and "run each aspect apart" in hint
     # no dominant reason, or one no setting fixes: no hint
     assert hints(_totals(100, {"too_few_matches": 30, "aspect_distorted": 30}, {}), config, [(640, 480)]) == []
     assert hints(_totals(100, {"degenerate": 80}, {}), config, [(640, 480)]) == []

@@ -80,7 +80,9 @@ def build_manifest(
         "rejected": {reason: int(totals["rejected." + reason]) for reason in filters.REASONS},
         "by_gap": {str(g): {k: int(v) for k, v in sorted(c.items())} for g, c in sorted(by_gap.items())},
     }
-    sizes = [tuple(s["image_size"]) for s in sequences if s["image_size"]]
+    # the frames of the sequences that lost the most pairs to a stretched crop first: the size hint's
+    worst = sorted(sequences, key=lambda s: -s["rejected"].get(filters.ASPECT_DISTORTED, 0))
+    sizes = [tuple(s["image_size"]) for s in worst if s["image_size"]]
     return {
         "format": shards.FORMAT,
         "version": shards.VERSION,
@@ -110,13 +112,20 @@ def hints(totals: dict[str, Any], config: PreprocessConfig, image_sizes: list[tu
     wide = bool(image_sizes) and float(np.median([w / h for w, h in image_sizes])) > 2.0
     kitti = " (or --preset kitti, for driving video)" if wide else ""
     if reason == filters.ASPECT_DISTORTED and image_sizes:
-        w, h = image_sizes[0]
+        w, h = image_sizes[0]  # the frames that lost the most pairs to it
         height = config.rectify.height
         width = rectify.width_at_aspect((w, h), height, SIZE_STEP)
+        others = sorted({(ow, oh) for ow, oh in image_sizes if abs(np.log((ow / oh) / (w / h))) > 0.1})
+        apart = (
+            f"; the other sequences' frames ({', '.join(f'{ow}x{oh}' for ow, oh in others)}) have another "
+            "aspect, and one run stores one size: run each aspect apart"
+            if others
+            else ""
+        )
         return [
             f"{share} were rejected because their crop is stretched too far to fit the stored size "
             f"{config.rectify.width}x{height} (frames are {w}x{h}): store them at the frames' aspect, "
-            f"--width {width} --height {height}{kitti}"
+            f"--width {width} --height {height}{kitti}{apart}"
         ]
     if reason in (filters.TOO_FEW_MATCHES, filters.TOO_FEW_INLIERS, filters.LOW_INLIER_RATIO, filters.CROP_TOO_SMALL):
         good = [
