@@ -185,8 +185,9 @@ class PairDataset(Dataset):
     ``source``: a dataset folder, a list of them, an open dataset (``weakrect.open_dataset``), or a
     list of ``PairRef``. ``size``: the (width, height) the images are resized to, K scaled to match
     (default: the first pair's stored size). ``augment``: True for the default
-    :class:`Augmentation` (flip, zoom-and-crop, colour jitter; the same for both images), or an
-    Augmentation. Raises InputError when there are no pairs, DatasetError when a shard is unreadable.
+    :class:`Augmentation` (both references': flip, zoom of x and y apart and crop, the same for
+    both images; no colour jitter), or an Augmentation (``Augmentation(brightness=0.2, ...)`` adds
+    jitter). Raises InputError when there are no pairs, DatasetError when a shard is unreadable.
 
     ``len`` is the number of pairs; ``dataset[i]`` (``-len <= i < len``, IndexError outside, so a
     ``for`` loop ends) is sample i of the current epoch, which visits every pair once. By default
