@@ -30,8 +30,9 @@ def test_recipes_resolve_to_the_references_settings():
     assert arn.model.arn and arn.loss.ssim_window == 7 and arn.loss.min_optimize and arn.optim.steps == 100000
     # the depth decoders upsample as each reference's: SC-SfMLearner nearest, sc_depth_pl bilinear
     assert (pairs.model.upsample, arn.model.upsample) == ("nearest", "bilinear")
-    # both references augment by flip and zoom only: no colour jitter
-    assert pairs.data.augment and arn.data.augment and pairs.data.colour_jitter == arn.data.colour_jitter == 0.0
+    # both references augment by flip and zoom only; weakrect adds colour jitter, its one deliberate
+    # difference in the data (small datasets overfit without it: README)
+    assert pairs.data.augment and arn.data.augment and pairs.data.colour_jitter == arn.data.colour_jitter == 0.2
     # the one deviation from sc_depth_pl (tests/train/test_train_stability.py): a detached triplet reference
     assert arn.loss.rot_triplet_detach and not pairs.loss.rot_triplet_detach
     assert (arn.loss.rot_triplet_margin, arn.loss.rot_triplet_weight, arn.loss.rot_consistency_weight) == (

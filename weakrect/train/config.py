@@ -41,10 +41,12 @@ class DataConfig:
         True,
         "Random flip and scale-and-crop (x and y zoomed apart in [1, 1.15], as both references; K kept consistent).",
     )
+    # not in either reference (they train on NYUv2's ~200k frames): without it the rectified arm of
+    # the 7-Scenes excerpt (75 pairs, 300 steps of batch 16) overfits, 0.2429 / 0.2318 against 0.1879
     colour_jitter: float = setting(
-        0.0,
-        "With --augment: brightness, contrast and saturation factors each drawn in [1 - v, 1 + v] "
-        "(0: none, as both references).",
+        0.2,
+        "With --augment: brightness, contrast and saturation factors each drawn in [1 - v, 1 + v] (0: none, "
+        "as both references; weakrect's 0.2 keeps small datasets from overfitting).",
     )
     val_fraction: float = setting(0.0, "Share of sequences held out for validation losses.")
 

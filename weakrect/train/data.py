@@ -116,7 +116,8 @@ class Augmentation:
     The defaults are both references' (SC-SfMLearner's and sc_depth_pl's training transforms): a
     horizontal flip with probability 0.5 and a zoom drawn in [1, 1.15] for x and y apart, cropped back
     at a random offset; no colour jitter (``brightness``, ``contrast``, ``saturation``: each a factor
-    drawn in [1 - v, 1 + v]; 0 leaves the colours as they are)."""
+    drawn in [1 - v, 1 + v]; 0 leaves the colours as they are). ``weakrect train`` adds jitter of 0.2
+    (``data.colour_jitter``), which small datasets need (README)."""
 
     flip_prob: float = 0.5
     max_scale: float = 1.15
