@@ -37,14 +37,22 @@ class Sequence:
     distortion: np.ndarray | None = None
 
 
-def walk_folders(root: Path, prune: Callable[[Path], bool] | None = None) -> Iterator[tuple[Path, list[str]]]:
+def walk_folders(
+    root: Path, prune: Callable[[Path], bool] | None = None, skipped: list[Path] | None = None
+) -> Iterator[tuple[Path, list[str]]]:
     """``(folder, file names)`` of ``root`` and every folder below it, in natural order, following
     links; hidden folders and non-colour ones (``depth/``, ``mask/``, ...) are skipped, and so are the
-    subfolders of a folder for which ``prune(folder)`` is true."""
+    subfolders of a folder for which ``prune(folder)`` is true. The non-colour folders skipped are
+    appended to ``skipped`` when it is given, in the order they are met."""
     for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
         here = Path(dirpath)
-        keep = (d for d in dirnames if not d.startswith(".") and not NON_COLOUR_DIRS.match(d))
-        dirnames[:] = [] if prune is not None and prune(here) else sorted(keep, key=natural_key)
+        if prune is not None and prune(here):
+            dirnames[:] = []
+        else:
+            visible = sorted((d for d in dirnames if not d.startswith(".")), key=natural_key)
+            dirnames[:] = [d for d in visible if not NON_COLOUR_DIRS.match(d)]
+            if skipped is not None:
+                skipped += [here / d for d in visible if NON_COLOUR_DIRS.match(d)]
         yield here, sorted(filenames, key=natural_key)
 
 
@@ -61,24 +69,18 @@ def walk_sequences(root: Path) -> list[tuple[Path, str]]:
     a phone user's folder of clips at normal speed) is a sequence, unless its own name says it is not
     colour (``depth.mp4``)."""
     found: list[tuple[Path, str]] = []
-    for here, filenames in walk_folders(root):
+    non_colour: list[Path] = []
+    for here, filenames in walk_folders(root, skipped=non_colour):
         if any(is_frame_file(here / f) for f in filenames):
             found.append((here, "frames"))
         found += [(here / f, "video") for f in filenames if is_video_file(here / f)]
-    for here, filenames in _non_colour_folders(root):
-        found += [(here / f, "video") for f in filenames if is_video_file(here / f) and is_frame_name(f)]
+    for folder in non_colour:
+        for dirpath, dirnames, filenames in os.walk(folder, followlinks=True):
+            dirnames[:] = sorted((d for d in dirnames if not d.startswith(".")), key=natural_key)
+            here = Path(dirpath)
+            videos = (f for f in sorted(filenames, key=natural_key) if is_frame_name(f) and is_video_file(here / f))
+            found += [(here / f, "video") for f in videos]
     return found
-
-
-def _non_colour_folders(root: Path) -> Iterator[tuple[Path, list[str]]]:
-    """``(folder, file names)`` of every non-hidden folder below ``root`` that :func:`walk_folders`
-    skips as non-colour, and of the folders below them."""
-    for here, _ in walk_folders(root):
-        for child in sorted(here.iterdir(), key=lambda p: natural_key(p.name)) if here.is_dir() else []:
-            if child.is_dir() and not child.name.startswith(".") and NON_COLOUR_DIRS.match(child.name):
-                for dirpath, dirnames, filenames in os.walk(child, followlinks=True):
-                    dirnames[:] = sorted((d for d in dirnames if not d.startswith(".")), key=natural_key)
-                    yield Path(dirpath), sorted(filenames, key=natural_key)
 
 
 def discover_sequences(
