@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from weakrect.hardware import cpu_has_native_bf16
 from weakrect.io import atomic
 from weakrect.train.config import build_config
-from weakrect.train.precision import cpu_has_native_bf16
 from weakrect.train.synthdata import synthetic_pair_dataset
 from weakrect.train.trainer import train
 

@@ -18,6 +18,7 @@ import pytest
 from click.testing import CliRunner
 from conftest import FAST, FAST_ARGS, pairs_of
 
+from weakrect import hardware
 from weakrect.cli import main
 from weakrect.errors import ConfigError, InputError, MatcherUnavailableError, OutputBusyError
 from weakrect.geometry import rotation_angle_deg
@@ -349,18 +350,24 @@ def test_auto_prefers_bf16_and_takes_int8_without_it(monkeypatch):
     monkeypatch.setattr(driver, "AUTO_MIN_PAIRS_PER_WORKER", {"bf16": 10, "int8": 20})
     present = object()
     config = PreprocessConfig.from_dict({**FAST, "execution": {"jobs": 1, "matcher": "auto"}})
-    for available, pairs, expected in (
-        ({"bf16", "int8"}, 100, "bf16"),
-        ({"int8"}, 100, "int8"),
-        ({"int8"}, 15, "float32"),  # too short to repay loading int8
-        ({"bf16", "int8"}, 5, "float32"),
-        (set(), 100, "float32"),
+    amx = {"avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8"}
+    for flags, available, pairs, expected in (
+        (amx, {"bf16", "int8"}, 100, "bf16"),
+        (amx, {"int8"}, 100, "int8"),
+        (amx, {"int8"}, 15, "float32"),  # too short to repay loading int8
+        (amx, {"bf16", "int8"}, 5, "float32"),
+        (amx, set(), 100, "float32"),
+        # an AVX2 CPU (AMD EPYC here) runs both engines emulated, slower than float32
+        ({"avx", "avx2", "fma"}, {"bf16", "int8"}, 100, "float32"),
+        ({"avx2", "avx_vnni"}, {"bf16", "int8"}, 100, "int8"),
+        ({"avx2", "avx512f", "avx512_bf16"}, {"bf16", "int8"}, 100, "bf16"),
     ):
+        monkeypatch.setattr(hardware, "cpu_flags", lambda flags=flags: frozenset(flags))
         monkeypatch.setattr(
             matching, "_ENGINES", {n: (present if n in available else None, "x") for n in ("bf16", "int8")}
         )
         got = driver._choose_matcher(config, pairs)
-        assert got == expected, (available, pairs)
+        assert got == expected, (flags, available, pairs)
 
 
 @pytest.mark.parametrize("name", ["bf16", "int8"])

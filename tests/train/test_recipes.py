@@ -8,6 +8,7 @@ import time
 import pytest
 import torch
 
+from weakrect import hardware
 from weakrect.config import load_preset
 from weakrect.errors import InputError
 from weakrect.train import precision, pretrained
@@ -64,10 +65,10 @@ def test_a_later_run_length_replaces_the_recipes():
 def test_precision_auto_follows_the_hardware(monkeypatch):
     cpu = torch.device("cpu")
     assert precision.resolve_precision("fp32", cpu) == "fp32" and precision.resolve_precision("bf16", cpu) == "bf16"
-    monkeypatch.setattr(precision, "cpu_flags", lambda: frozenset({"avx2", "avx512f"}))
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2", "avx512f"}))
     assert precision.resolve_precision("auto", cpu) == "fp32"
     for flag in ("amx_bf16", "avx512_bf16"):
-        monkeypatch.setattr(precision, "cpu_flags", lambda flag=flag: frozenset({"avx2", flag}))
+        monkeypatch.setattr(hardware, "cpu_flags", lambda flag=flag: frozenset({"avx2", flag}))
         assert precision.resolve_precision("auto", cpu) == "bf16"
     with precision.autocast(cpu, "bf16"):
         assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.bfloat16

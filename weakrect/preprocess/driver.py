@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import hardware
 from .._version import __version__
 from ..config import fingerprint, to_dict
 from ..dataset import shards
@@ -54,6 +55,7 @@ FEATURE_CHUNK = 4  # key frames per feature task
 # pair; int8 imports torch (about 1.5 s a worker, as much again in this process for its self-test)
 # and saves about 14 ms (bench/matchers.py: bf16 the faster on 200 to 2,000 frames)
 AUTO_MIN_PAIRS_PER_WORKER = {"bf16": 30, "int8": 200}
+NATIVE = {"bf16": hardware.cpu_has_native_bf16, "int8": hardware.cpu_has_native_int8}  # auto needs these
 
 
 @dataclass
@@ -326,8 +328,10 @@ def _choose_matcher(config: PreprocessConfig, pending_pairs: int) -> str:
     records it and every worker uses exactly it (a worker that cannot run it fails, never falls back).
 
     An explicit accelerated engine that this machine cannot run is a MatcherUnavailableError;
-    ``auto`` takes bf16, else int8, only for runs long enough to repay loading it and only where it
-    passes its self-test, else float32 (all give identical matches).
+    ``auto`` takes bf16, else int8, only where the CPU runs that product natively (AMX or AVX-512
+    BF16; AMX or VNNI: elsewhere it is emulated and slower than float32), only for runs long enough
+    to repay loading it and only where it passes its self-test, else float32 (all give identical
+    matches).
     """
     from .matching import engine, require_engine
 
@@ -340,7 +344,7 @@ def _choose_matcher(config: PreprocessConfig, pending_pairs: int) -> str:
     jobs = execution.jobs
     workers = (os.cpu_count() or 1) if jobs == -1 else (1 if execution.backend == "dask" else jobs)
     for name, min_pairs in AUTO_MIN_PAIRS_PER_WORKER.items():
-        if pending_pairs >= min_pairs * workers and engine(name) is not None:
+        if pending_pairs >= min_pairs * workers and NATIVE[name]() and engine(name) is not None:
             return name
     return "float32"
 
