@@ -22,8 +22,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) examples/demo.py
 
+# two test processes, one per core of the 2-core CI machine (most tests run on one core); a file's
+# tests stay in one process, so its module fixtures are built once
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 # ruff as linter and formatter (settings in pyproject.toml); `make format` rewrites what `make lint` rejects
 lint: $(STAMP)
