@@ -351,23 +351,61 @@ def test_auto_prefers_bf16_and_takes_int8_without_it(monkeypatch):
     present = object()
     config = PreprocessConfig.from_dict({**FAST, "execution": {"jobs": 1, "matcher": "auto"}})
     amx = {"avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8"}
-    for flags, available, pairs, expected in (
-        (amx, {"bf16", "int8"}, 100, "bf16"),
-        (amx, {"int8"}, 100, "int8"),
-        (amx, {"int8"}, 15, "float32"),  # too short to repay loading int8
-        (amx, {"bf16", "int8"}, 5, "float32"),
-        (amx, set(), 100, "float32"),
+    intel, amd = "GenuineIntel", "AuthenticAMD"
+    for vendor, flags, available, pairs, expected in (
+        (intel, amx, {"bf16", "int8"}, 100, "bf16"),
+        (intel, amx, {"int8"}, 100, "int8"),
+        (intel, amx, {"int8"}, 15, "float32"),  # too short to repay loading int8
+        (intel, amx, {"bf16", "int8"}, 5, "float32"),
+        (intel, amx, set(), 100, "float32"),
+        (intel, {"avx2", "avx512f", "avx512_bf16"}, {"bf16", "int8"}, 100, "bf16"),
         # an AVX2 CPU (AMD EPYC here) runs both engines emulated, slower than float32
-        ({"avx", "avx2", "fma"}, {"bf16", "int8"}, 100, "float32"),
-        ({"avx2", "avx_vnni"}, {"bf16", "int8"}, 100, "int8"),
-        ({"avx2", "avx512f", "avx512_bf16"}, {"bf16", "int8"}, 100, "bf16"),
+        (amd, {"avx", "avx2", "fma"}, {"bf16", "int8"}, 100, "float32"),
+        (amd, {"avx2", "avx_vnni"}, {"bf16", "int8"}, 100, "int8"),
+        # MKL does not accelerate bf16 on an AMD CPU with AVX-512 BF16 (slower than float32 there);
+        # oneDNN's int8 product is native on it
+        (amd, {"avx2", "avx512f", "avx512_bf16", "avx512_vnni"}, {"bf16", "int8"}, 100, "int8"),
+        (amd, {"avx2", "avx512f", "avx512_bf16"}, {"bf16", "int8"}, 100, "float32"),
     ):
         monkeypatch.setattr(hardware, "cpu_flags", lambda flags=flags: frozenset(flags))
+        monkeypatch.setattr(hardware, "cpu_vendor", lambda vendor=vendor: vendor)
         monkeypatch.setattr(
             matching, "_ENGINES", {n: (present if n in available else None, "x") for n in ("bf16", "int8")}
         )
         got = driver._choose_matcher(config, pairs)
-        assert got == expected, (flags, available, pairs)
+        assert got == expected, (vendor, flags, available, pairs)
+
+
+_CPUINFO = """processor\t: 0
+vendor_id\t: {vendor}
+cpu family\t: {family}
+model name\t: {model}
+flags\t\t: fpu sse2 avx2 {flags}
+
+processor\t: 1
+vendor_id\t: {vendor}
+flags\t\t: fpu sse2
+"""
+
+
+def test_cpuinfo_gives_the_first_processors_vendor_and_flags(monkeypatch):
+    """/proc/cpuinfo as Linux writes it (tabs before the colons, one block a processor): the bf16
+    engine counts as native on an Intel CPU with the flags, not on an AMD one with the same flags."""
+    for vendor, family, model, flags, mkl_bf16, int8 in (
+        ("GenuineIntel", 6, "Intel(R) Xeon(R) Platinum 8488C", "avx512f avx512_bf16 amx_bf16 amx_int8", True, True),
+        ("AuthenticAMD", 26, "AMD EPYC 9R45", "avx512f avx512_bf16 avx512_vnni", False, True),
+        ("AuthenticAMD", 23, "AMD EPYC 7R32", "fma", False, False),
+    ):
+        text = _CPUINFO.format(vendor=vendor, family=family, model=model, flags=flags)
+        fields = hardware.parse_cpuinfo("\n" + text)
+        assert fields["vendor_id"] == vendor and fields["model name"] == model
+        assert set(fields["flags"].split()) == {"fpu", "sse2", "avx2", *flags.split()}
+        monkeypatch.setattr(hardware, "_cpuinfo", lambda fields=fields: fields)
+        assert hardware.cpu_vendor() == vendor
+        assert hardware.cpu_has_native_bf16() == ("avx512_bf16" in flags)  # oneDNN: by instruction set
+        assert hardware.mkl_has_native_bf16() == mkl_bf16
+        assert hardware.cpu_has_native_int8() == int8
+    assert hardware.parse_cpuinfo("") == {}
 
 
 @pytest.mark.parametrize("name", ["bf16", "int8"])

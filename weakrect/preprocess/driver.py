@@ -53,9 +53,10 @@ FEATURE_CHUNK = 4  # key frames per feature task
 # --matcher auto takes an accelerated engine from this many candidate pairs per worker. bf16 loads
 # torch's library without importing torch (about 0.25 s of a worker's CPU) and saves about 11 ms a
 # pair; int8 imports torch (about 1.5 s a worker, as much again in this process for its self-test)
-# and saves about 14 ms (bench/matchers.py: bf16 the faster on 200 to 2,000 frames)
+# and saves about 14 ms (bench/matchers.py on the Xeon: bf16 the faster on 200 to 2,000 frames; on
+# an AMD EPYC with AVX-512, whose bf16 MKL does not accelerate, int8 saved 25-29 ms a pair)
 AUTO_MIN_PAIRS_PER_WORKER = {"bf16": 30, "int8": 200}
-NATIVE = {"bf16": hardware.cpu_has_native_bf16, "int8": hardware.cpu_has_native_int8}  # auto needs these
+NATIVE = {"bf16": hardware.mkl_has_native_bf16, "int8": hardware.cpu_has_native_int8}  # auto needs these
 
 
 @dataclass
