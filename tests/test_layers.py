@@ -10,7 +10,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "weakrect"
 
 # Lowest first. A module may import modules of its own layer or of a lower one, never of a higher one.
 LAYERS = [
-    ("base", ["weakrect._version", "weakrect.errors", "weakrect.config", "weakrect.geometry"]),
+    ("base", ["weakrect._version", "weakrect.errors", "weakrect.config", "weakrect.geometry", "weakrect.hardware"]),
     ("io", ["weakrect.io", "weakrect.synthetic"]),
     ("dataset", ["weakrect.dataset"]),
     ("preprocess", ["weakrect.preprocess"]),
