@@ -51,7 +51,8 @@ def cpu_vendor() -> str:
 
 
 def cpu_has_native_bf16() -> bool:
-    """AMX or AVX-512 BF16: bf16 products at a multiple of fp32's rate."""
+    """AMX or AVX-512 BF16: bf16 products at a multiple of fp32's rate in libraries that dispatch by
+    instruction set (oneDNN, torch's bf16 autocast); MKL's GEMM also needs ``mkl_has_native_bf16``."""
     return any(flag in cpu_flags() for flag in BF16_CPU_FLAGS)
 
 

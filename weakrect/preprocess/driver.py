@@ -329,8 +329,9 @@ def _choose_matcher(config: PreprocessConfig, pending_pairs: int) -> str:
     records it and every worker uses exactly it (a worker that cannot run it fails, never falls back).
 
     An explicit accelerated engine that this machine cannot run is a MatcherUnavailableError;
-    ``auto`` takes bf16, else int8, only where the CPU runs that product natively (AMX or AVX-512
-    BF16; AMX or VNNI: elsewhere it is emulated and slower than float32), only for runs long enough
+    ``auto`` takes bf16, else int8, only where the CPU runs that product natively (``NATIVE``: AMX or
+    AVX-512 BF16 on an Intel CPU, MKL picking its kernels by vendor; AMX or VNNI: elsewhere it is
+    emulated and slower than float32), only for runs long enough
     to repay loading it and only where it passes its self-test, else float32 (all give identical
     matches).
     """
