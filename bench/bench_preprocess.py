@@ -129,12 +129,15 @@ def naive(raw: Path, out: Path, every: int, k: int, threads: int, limit: int = 0
     }
 
 
-def weakrect_run(raw: Path, out: Path, jobs: int, every: int, matcher: str = "auto", rotations: str = "graph") -> dict:
+def weakrect_run(
+    raw: Path, out: Path, jobs: int, every: int, matcher: str = "auto", rotations: str = "graph", ransac: str = ""
+) -> dict:
     """Run `weakrect preprocess` in a child process (its own peak memory) and read back its timings.
 
     The output is cleared first: a finished dataset of the same configuration would be reused.
     """
     shutil.rmtree(out, ignore_errors=True)
+    pose = {"rotations": rotations, **({"ransac": ransac} if ransac else {})}
     code = (
         "import json, resource, sys, time; from collections import Counter\n"
         "from weakrect.preprocess import PreprocessConfig, preprocess\n"
@@ -142,7 +145,7 @@ def weakrect_run(raw: Path, out: Path, jobs: int, every: int, matcher: str = "au
         "def prog(e, **i):\n"
         "    if e in ('unit', 'features', 'poses'): t.update(i['timings'])\n"
         f"s = time.perf_counter(); m = preprocess({str(raw)!r}, {str(out)!r}, "
-        f"PreprocessConfig.from_dict({{'sampling': {{'every': {every}}}, 'pose': {{'rotations': {rotations!r}}}}}), "
+        f"PreprocessConfig.from_dict({{'sampling': {{'every': {every}}}, 'pose': {pose!r}}}), "
         f"jobs={jobs}, overwrite=True, "
         f"progress=prog, matcher={matcher!r})\n"
         "w = time.perf_counter() - s\n"
@@ -199,6 +202,8 @@ def table(rows: list[dict]) -> None:
     cell(f"weakrect --jobs {rows[0]['jobs']}, pairs/s", lambda r: rate(r["ours"]))
     cell("  matcher", lambda r: r["ours"]["matcher"])
     cell("  same, --matcher float32", lambda r: rate(r["float32"]))
+    if any(r["ransac"] for r in rows):
+        cell("  same, the other --ransac", lambda r: rate(r["ransac"]))
     for threads, label in NAIVE.items():
         cell(f"naive, {label}, pairs/s", lambda r, t=threads: rate(r["naive"].get(t)))
     for threads, label in NAIVE.items():
@@ -210,6 +215,8 @@ def table(rows: list[dict]) -> None:
         )
     cell("residual weakrect, deg", lambda r: residual(r["ours"]))
     cell("residual float32 matcher, deg", lambda r: residual(r["float32"]))
+    if any(r["ransac"] for r in rows):
+        cell("residual, the other --ransac, deg", lambda r: residual(r["ransac"]))
     cell("residual naive (1 thread), deg", lambda r: residual(r["naive"].get(1)))
     width = max(len(k) for k in cells) + 2
     print()
@@ -246,6 +253,12 @@ def main() -> int:
     ap.add_argument("--skip-pairwise", action="store_true", help="no --rotations pairwise run")
     ap.add_argument("--skip-float32", action="store_true", help="no --matcher float32 runs beside the default's engine")
     ap.add_argument(
+        "--compare-ransac",
+        default="",
+        metavar="ENGINE",
+        help="also run weakrect with --ransac ENGINE, alternating with the default's runs (colmap or opencv)",
+    )
+    ap.add_argument(
         "--graph-keys", type=int, default=10000, help="key frames of the synthetic graph to average (0: skip)"
     )
     args = ap.parse_args()
@@ -261,20 +274,24 @@ def main() -> int:
         # The --matcher float32 runs (the accelerated engine's effect) alternate with the default's,
         # so a drift of the machine's speed does not fall on one of them.
         compare = not args.skip_float32
-        runs, f32 = [], []
+        runs, f32, other = [], [], []
         for _ in range(args.repeat):
             runs.append(weakrect_run(raw, ROOT / "weakrect", args.jobs, 1))
             if compare and runs[0]["matcher"] != "float32":
                 f32.append(weakrect_run(raw, ROOT / "weakrect", args.jobs, 1, "float32"))
+            if args.compare_ransac:
+                other.append(weakrect_run(raw, ROOT / "weakrect", args.jobs, 1, ransac=args.compare_ransac))
         runs.sort(key=lambda r: r["wall_s"])
         f32.sort(key=lambda r: r["wall_s"])
+        other.sort(key=lambda r: r["wall_s"])
         ours = runs[len(runs) // 2]
         show(f"weakrect --jobs {args.jobs}", ours)
         graph_share(ours)
         if len(runs) > 1:
             rates = ", ".join(f"{r['pairs_per_s']:.1f}" for r in runs)
             print(f"{'':<22} {len(runs)} runs: {rates} pairs/s (median shown)")
-        row = {"frames": frames, "jobs": args.jobs, "raw": raw, "ours": ours, "naive": {}, "float32": None}
+        row = {"frames": frames, "jobs": args.jobs, "raw": raw, "ours": ours, "naive": {}}
+        row.update(float32=None, ransac=None)
         if f32:
             row["float32"] = f32[len(f32) // 2]
             show("--matcher float32", row["float32"])
@@ -282,6 +299,14 @@ def main() -> int:
             print(
                 f"{'':<22} {len(f32)} runs: {rates} pairs/s; {ours['matcher']} is "
                 f"{ours['pairs_per_s'] / row['float32']['pairs_per_s']:.2f}x float32 (medians)"
+            )
+        if other:
+            alt = row["ransac"] = other[len(other) // 2]
+            show(f"--ransac {args.compare_ransac}", alt)
+            rates = ", ".join(f"{r['pairs_per_s']:.1f}" for r in other)
+            print(
+                f"{'':<22} {len(other)} runs: {rates} pairs/s; the default is "
+                f"{ours['pairs_per_s'] / alt['pairs_per_s']:.2f}x --ransac {args.compare_ransac} (medians)"
             )
         if not args.skip_naive:
             # The issue's baseline runs "in one process": one OpenCV thread, as weakrect's workers.

@@ -47,10 +47,10 @@ def render(name: str, frames: int, seed: int, trajectory: str, scene_options: di
     return out
 
 
-def run(raw: Path, mode: str, every: int, real: bool) -> dict:
-    out = ROOT / "out" / f"{raw.name}_{mode}"
+def run(raw: Path, mode: str, every: int, real: bool, ransac: str = "colmap") -> dict:
+    out = ROOT / "out" / f"{raw.name}_{mode}_{ransac}"
     shutil.rmtree(out, ignore_errors=True)  # a finished dataset of the same settings would be reused
-    cfg = PreprocessConfig.from_dict({"sampling": {"every": every}, "pose": {"rotations": mode}})
+    cfg = PreprocessConfig.from_dict({"sampling": {"every": every}, "pose": {"rotations": mode, "ransac": ransac}})
     start = time.perf_counter()
     manifest = preprocess(raw, out, cfg, jobs=2)
     wall = time.perf_counter() - start
@@ -81,7 +81,10 @@ def run(raw: Path, mode: str, every: int, real: bool) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="one seed of each kind")
+    ap.add_argument("--modes", default="pairwise,graph", help="--rotations modes to run, comma-separated")
+    ap.add_argument("--ransac", default="colmap", help="--ransac engines to run side by side, comma-separated")
     args = ap.parse_args()
+    modes, engines = args.modes.split(","), args.ransac.split(",")
     seeds = (1,) if args.quick else (0, 1, 2)
     inputs = []
     for seed in seeds:
@@ -94,16 +97,17 @@ def main() -> int:
     if (SEVEN_SCENES / "camera-intrinsics.txt").is_file():
         inputs.append(("7scenes", SEVEN_SCENES, 10, True))
     results = []
-    print(f"{'input':<16} {'mode':<9} {'kept':>9} {'of crop-ok':>10} {'mean':>7} {'median':>7} {'p90':>7}  graph/run")
+    print(f"{'input':<16} {'mode':<16} {'kept':>9} {'of crop-ok':>10} {'mean':>7} {'median':>7} {'p90':>7}  graph/run")
     for kind, raw, every, real in inputs:
-        for mode in ("pairwise", "graph"):
-            r = {"kind": kind, "input": raw.name, "mode": mode, **run(raw, mode, every, real)}
+        for mode, ransac in [(m, e) for m in modes for e in engines]:
+            r = {"kind": kind, "input": raw.name, "mode": mode, "ransac": ransac, **run(raw, mode, every, real, ransac)}
             results.append(r)
             fmt = lambda v: "   n/a" if v is None else f"{v:7.3f}"  # noqa: E731
             share = f"{100 * r['kept_share']:.0f} %"
             print(
-                f"{raw.name:<16} {mode:<9} {r['kept']:>4}/{r['candidates']:<4} {share:>10} {fmt(r['mean_deg'])} "
-                f"{fmt(r['median_deg'])} {fmt(r['p90_deg'])}  {r['graph_s']:.2f}/{r['wall_s']:.0f} s",
+                f"{raw.name:<16} {mode + ' ' + ransac:<16} {r['kept']:>4}/{r['candidates']:<4} {share:>10} "
+                f"{fmt(r['mean_deg'])} {fmt(r['median_deg'])} {fmt(r['p90_deg'])}  "
+                f"{r['graph_s']:.2f}/{r['wall_s']:.0f} s",
                 flush=True,
             )
     (ROOT / "results.json").write_text(json.dumps(results, indent=1))

@@ -93,22 +93,56 @@ def test_refine_pose_reaches_colmaps_optimum():
         assert geometry.refine_pose(R, np.zeros(3), p0, p1, K) is None
 
 
-def test_estimate_pose_recovers_rotation_with_outliers():
+def test_pose_from_essential_picks_the_decomposition_in_front_on_a_short_baseline():
+    """A 1 cm baseline before points 2-6 m away: every point lies beyond cv2.recoverPose's 50-baseline
+    cut, which then picks a wrong decomposition on about half the pairs; the closed-form depths pick
+    the right one for either sign of E."""
+    import cv2
+
+    rng = np.random.default_rng(7)
+    K = np.array([[500.0, 0, 319.5], [0, 510.0, 239.5], [0, 0, 1]])
+    opencv_wrong = 0
+    for _ in range(20):
+        X0 = rng.uniform([-2, -1.5, 2], [2, 1.5, 6], (300, 3))
+        R = random_rotation(rng, 5)
+        t = rng.normal(size=3)
+        t *= 0.01 / np.linalg.norm(t)
+        x0, x1 = X0 @ K.T, (X0 @ R.T + t) @ K.T
+        p0, p1 = x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:]
+        E = geometry.skew(t / np.linalg.norm(t)) @ R
+        for sign in (1.0, -1.0):
+            R_, t_, in_front = geometry.pose_from_essential(sign * E, p0, p1, K)
+            assert geometry.rotation_angle_deg(R_ @ R.T) < 1e-6
+            assert t_ @ t / np.linalg.norm(t) > 1 - 1e-9 and in_front == 300
+            _, R_cv, _, _ = cv2.recoverPose(sign * E, p0, p1, K)
+            opencv_wrong += geometry.rotation_angle_deg(R_cv @ R.T) > 1.0
+    assert opencv_wrong >= 5  # the case the closed form is there for
+
+
+@pytest.mark.parametrize("ransac", ["colmap", "opencv"])
+def test_estimate_pose_recovers_rotation_with_outliers(ransac):
     rng = np.random.default_rng(2)
     K, R, t, p0, p1, _ = _two_view(rng, 400)
     p0 = p0 + rng.normal(0, 0.3, p0.shape)
     p1 = p1 + rng.normal(0, 0.3, p1.shape)
     p1[:80] = rng.uniform([0, 0], [640, 480], (80, 2))  # 20% outliers
-    est = pose.estimate_pose(p0, p1, K, (640, 480), pose.PoseConfig(), seed=3)
+    config = pose.PoseConfig(ransac=ransac)
+    est = pose.estimate_pose(p0, p1, K, (640, 480), config, seed=3)
     assert est is not None
     assert geometry.rotation_angle_deg(est.R.T @ R) < 0.05
     assert np.degrees(np.arccos(est.t @ t / np.linalg.norm(t))) < 2.0
     assert est.inlier_mask[:80].sum() < 8 and est.inlier_mask[80:].mean() > 0.9
-    again = pose.estimate_pose(p0, p1, K, (640, 480), pose.PoseConfig(), seed=3)
+    again = pose.estimate_pose(p0, p1, K, (640, 480), config, seed=3)
     np.testing.assert_array_equal(again.R, est.R)
+    # other seeds, other RANSAC streams: the same basin (the refined poses differ by the inliers
+    # their starts admit, 0.023 or 0.031 deg from the truth here, either engine)
+    for seed in range(4, 10):
+        other = pose.estimate_pose(p0, p1, K, (640, 480), config, seed=seed)
+        assert geometry.rotation_angle_deg(other.R.T @ R) < 0.05
 
 
-def test_planar_scene_is_ambiguous_and_3d_scene_is_not():
+@pytest.mark.parametrize("ransac", ["colmap", "opencv"])
+def test_planar_scene_is_ambiguous_and_3d_scene_is_not(ransac):
     rng = np.random.default_rng(4)
     K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
     R = geometry.so3_exp(np.radians([1.0, 2.0, 0.5]))
@@ -121,13 +155,14 @@ def test_planar_scene_is_ambiguous_and_3d_scene_is_not():
     plane = np.column_stack([rng.uniform(-1.5, 1.5, 400), rng.uniform(-1, 1, 400), np.full(400, 3.0)])
     plane[:, 2] += 0.3 * plane[:, 0]  # a slanted wall
     p0, p1 = project(plane), project(plane @ R.T + t)
-    est = pose.estimate_pose(p0, p1, K, (640, 480), pose.PoseConfig())
+    est = pose.estimate_pose(p0, p1, K, (640, 480), pose.PoseConfig(ransac=ransac))
     assert (
         geometry.planar_ambiguity_deg(est.R, geometry.planar_rivals(p0, p1, K, est.R, est.t, 1.0, 1.5)) > 1.0
     )  # a rival pose as good as the true one
     box = rng.uniform([-1.5, -1, 1.5], [1.5, 1, 5], (400, 3))
     q0, q1 = project(box), project(box @ R.T + t)
-    est = pose.estimate_pose(q0, q1, K, (640, 480), pose.PoseConfig())
+    est = pose.estimate_pose(q0, q1, K, (640, 480), pose.PoseConfig(ransac=ransac))
+    assert geometry.rotation_angle_deg(est.R @ R.T) < 0.01
     assert geometry.planar_ambiguity_deg(est.R, geometry.planar_rivals(q0, q1, K, est.R, est.t, 1.0, 1.5)) == 0.0
 
 

@@ -88,8 +88,9 @@ def estimate_relative_pose(
     **settings: Any,
 ) -> RelativePose | None:
     """Relative pose of two views of one camera from pixel correspondences, as ``weakrect
-    preprocess`` estimates each pair's: five-point LO-RANSAC (pycolmap) on the Sampson error, then
-    Levenberg-Marquardt refinement on the inliers and again on the tight matches.
+    preprocess`` estimates each pair's: five-point LO-RANSAC (OpenCV's USAC, or pycolmap's with
+    ``ransac="colmap"``) on the Sampson error, then Levenberg-Marquardt refinement on the inliers and
+    again on the tight matches.
 
     Args:
         points0, points1: (N, 2) matching pixel coordinates (x, y) in images 0 and 1, any float
@@ -97,8 +98,8 @@ def estimate_relative_pose(
             unless ``distortion`` is given.
         K: (3, 3) pinhole intrinsics in pixels, shared by both images (``[[fx, s, cx], [0, fy,
             cy], [0, 0, 1]]``).
-        image_size: (width, height) in pixels. It only describes the camera to COLMAP and does
-            not change the estimate; default ``(2 cx + 1, 2 cy + 1)``.
+        image_size: (width, height) in pixels. It only describes the camera to COLMAP
+            (``ransac="colmap"``) and does not change the estimate; default ``(2 cx + 1, 2 cy + 1)``.
         distortion: OpenCV distortion coefficients (k1, k2, p1, p2[, k3, ...]) of the points;
             they are undistorted first, as the pipeline does. ``inlier_mask`` still indexes
             the input points.

@@ -235,6 +235,40 @@ def homography_poses(
     return poses
 
 
+def pose_from_essential(
+    E: np.ndarray, points0: np.ndarray, points1: np.ndarray, K: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The decomposition (R, unit t) of an essential matrix that puts the most correspondences in
+    front of both cameras, and that count.
+
+    E: (3, 3) with ``x1^T E x0 = 0`` for normalised coordinates; points: (N, 2) undistorted pixels
+    of the inliers. Each point's two depths are solved for in closed form (least squares of
+    ``z1 x1 = z0 R x0 + t``), with no distance cut: ``cv2.recoverPose`` drops points farther than
+    50 baselines, which on a short baseline is nearly all of them, and then picks the wrong one of
+    the four decompositions (seen on the rendered walk's pairs).
+    """
+    U, _, Vt = np.linalg.svd(np.asarray(E, np.float64))
+    U = U if np.linalg.det(U) > 0 else -U
+    Vt = Vt if np.linalg.det(Vt) > 0 else -Vt
+    W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    Kinv = np.linalg.inv(K)
+    x0, x1 = _homogeneous(points0) @ Kinv.T, _homogeneous(points1) @ Kinv.T
+    best: tuple[np.ndarray, np.ndarray, int] | None = None
+    for R in (U @ W @ Vt, U @ W.T @ Vt):
+        a = x0 @ R.T  # R x0 per point
+        aa, ab, bb = (a * a).sum(1), (a * x1).sum(1), (x1 * x1).sum(1)
+        det = np.where(np.abs(aa * bb - ab * ab) > 1e-15, aa * bb - ab * ab, np.inf)
+        for t in (U[:, 2], -U[:, 2]):
+            # normal equations of [R x0, -x1] [z0, z1]^T = -t
+            r0, r1 = -(a @ t), x1 @ t
+            z0 = (bb * r0 + ab * r1) / det
+            z1 = (ab * r0 + aa * r1) / det
+            count = int(np.count_nonzero((z0 > 0) & (z1 > 0)))
+            if best is None or count > best[2]:
+                best = (R, t / np.linalg.norm(t), count)
+    return best
+
+
 def msac_cost(errors_px: np.ndarray, threshold_px: float) -> float:
     """Truncated quadratic (MSAC) cost of residuals: how well a hypothesis explains all matches."""
     return float(np.square(np.minimum(errors_px, threshold_px)).sum())

@@ -171,7 +171,8 @@ def test_seven_scenes_end_to_end(seven_scenes, tmp_path):
     assert np.median(residual) <= 1.5
 
 
-def test_a_second_ransac_flags_a_pair_whose_matches_leave_the_rotation_loose(seven_scenes):
+@pytest.mark.parametrize("ransac", ["colmap", "opencv"])
+def test_a_second_ransac_flags_a_pair_whose_matches_leave_the_rotation_loose(seven_scenes, ransac):
     """7-Scenes frames 70 and 80: about 100 matches on a narrow, blurred view, where one LO-RANSAC
     lands 0.4 to 7 deg from the ground truth depending on its seed, each pose about as well supported.
     The second opinion (``pose.second_opinion``, a RANSAC from another seed) makes most of those pairs
@@ -182,8 +183,8 @@ def test_a_second_ransac_flags_a_pair_whose_matches_leave_the_rotation_loose(sev
     from weakrect.preprocess import matching, pair
 
     K = np.loadtxt(seven_scenes / "camera-intrinsics.txt")
-    on = PreprocessConfig()
-    off = PreprocessConfig.from_dict({"pose": {"second_opinion": False}})
+    on = PreprocessConfig.from_dict({"pose": {"ransac": ransac}})
+    off = PreprocessConfig.from_dict({"pose": {"second_opinion": False, "ransac": ransac}})
     feats = {
         i: matching.extract_features(
             cv2.imread(str(seven_scenes / f"frame-{i:06d}.color.jpg"), cv2.IMREAD_GRAYSCALE), on.matching

@@ -1,15 +1,16 @@
-"""Pose stage: a pair's relative pose from its matches (five-point LO-RANSAC via pycolmap, then
-Levenberg-Marquardt refinement on the Sampson error)."""
+"""Pose stage: a pair's relative pose from its matches (five-point LO-RANSAC, pycolmap's or OpenCV's
+USAC, then Levenberg-Marquardt refinement on the Sampson error)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import ClassVar
 
+import cv2
 import numpy as np
 
 from ..config import check, setting
-from ..geometry import refine_pose, rotation_angle_deg, sampson_error_px
+from ..geometry import msac_cost, pose_from_essential, refine_pose, rotation_angle_deg, sampson_error_px
 from . import colmap_adapter
 
 
@@ -37,6 +38,12 @@ class PoseConfig:
         "the orientations; every other pair picks its pose or a rival by the graph, deg.",
     )
 
+    ransac: str = setting(
+        "opencv",
+        "Five-point RANSAC: pycolmap's LO-RANSAC (colmap) or OpenCV's USAC with inner local optimisation "
+        "(opencv), both within the trial bounds below and refined alike; docs/preprocess.md has both measured.",
+        choices=("colmap", "opencv"),
+    )
     max_error_px: float = setting(1.0, "RANSAC inlier threshold on the Sampson error, px.")
     # pycolmap's default of 1000 minimum trials costs time without gaining accuracy here; 50 let a
     # planar rival through on one of four synthetic seeds (0.7 deg off)
@@ -159,6 +166,8 @@ def _ransac(
     if max_points and len(points0) > max_points:
         # Hypotheses are found and scored on a seeded subset; the refinements use every match.
         sample = np.sort(np.random.default_rng(stream).choice(len(points0), max_points, replace=False))
+    if config.ransac == "opencv":
+        return _usac(points0[sample], points1[sample], K, config, stream)
     return colmap_adapter.estimate_relative_pose(
         points0[sample],
         points1[sample],
@@ -207,3 +216,63 @@ def _refined(
                 R, t = refined
                 err = sampson_error_px(points0, points1, K, R, t)
     return PoseEstimate(R=R, t=t, inlier_mask=err <= config.max_error_px)
+
+
+def _usac(
+    points0: np.ndarray, points1: np.ndarray, K: np.ndarray, config: PoseConfig, stream: int
+) -> colmap_adapter.RelativePose | None:
+    """OpenCV's USAC five-point RANSAC (uniform sampling, MSAC score, inner local optimisation),
+    seeded by ``stream``, with pycolmap's trial bounds: exactly ``min_num_trials`` hypotheses, then,
+    when the inlier ratio found asks for more at ``confidence``, a second run with up to
+    ``max_num_trials`` (USAC itself has no minimum: on a well-matched pair it stops after a dozen
+    hypotheses, and a loose pair's other basin then wins on some seeds). The decomposition is picked
+    by :func:`geometry.pose_from_essential`; several essential matrices by their MSAC cost."""
+    p0 = np.ascontiguousarray(points0, np.float64)
+    p1 = np.ascontiguousarray(points1, np.float64)
+    found = _usac_run(p0, p1, K, config, stream, 1.0, config.min_num_trials)
+    if found is not None:
+        ratio = found.inlier_mask.mean()
+        miss = 1.0 - ratio**5  # a minimal sample with an outlier
+        needed = np.log1p(-config.confidence) / np.log(miss) if 0.0 < miss < 1.0 else 0.0
+        if needed <= config.min_num_trials:
+            return found
+    more = _usac_run(p0, p1, K, config, stream ^ 0x5DEECE6, config.confidence, config.max_num_trials)
+    if found is None or more is None:
+        return more or found
+    cost = [msac_cost(sampson_error_px(p0, p1, K, q.R, q.t), config.max_error_px) for q in (found, more)]
+    return more if cost[1] < cost[0] else found
+
+
+def _usac_run(
+    p0: np.ndarray, p1: np.ndarray, K: np.ndarray, config: PoseConfig, stream: int, confidence: float, trials: int
+) -> colmap_adapter.RelativePose | None:
+    params = cv2.UsacParams()
+    params.sampler = cv2.SAMPLING_UNIFORM
+    params.score = cv2.SCORE_METHOD_MSAC
+    params.loMethod = cv2.LOCAL_OPTIM_INNER_LO
+    params.loIterations = 10
+    params.loSampleSize = 14
+    params.maxIterations = int(trials)
+    params.confidence = float(confidence)  # 1.0: run all of ``trials``
+    params.threshold = float(config.max_error_px)
+    params.randomGeneratorState = int(stream) & 0x7FFFFFFF
+    params.isParallel = False
+    no_distortion = np.zeros(5)
+    try:
+        E, mask = cv2.findEssentialMat(p0, p1, K, K, no_distortion, no_distortion, params=params)
+    except cv2.error:
+        return None
+    if E is None or mask is None or E.shape[0] < 3 or E.shape[0] % 3:
+        return None
+    inliers = mask.reshape(-1) > 0
+    if inliers.sum() < 5:
+        return None
+    best = None
+    for row in range(0, E.shape[0], 3):
+        R, t, _ = pose_from_essential(E[row : row + 3], p0[inliers], p1[inliers], K)
+        errors = sampson_error_px(p0, p1, K, R, t)
+        cost = msac_cost(errors, config.max_error_px)
+        if best is None or cost < best[0]:
+            best = (cost, R, t, errors <= config.max_error_px)
+    _, R, t, mask = best
+    return colmap_adapter.RelativePose(R=R, t=t, inlier_mask=mask)
