@@ -290,8 +290,15 @@ def main() -> int:
         if len(runs) > 1:
             rates = ", ".join(f"{r['pairs_per_s']:.1f}" for r in runs)
             print(f"{'':<22} {len(runs)} runs: {rates} pairs/s (median shown)")
-        row = {"frames": frames, "jobs": args.jobs, "raw": raw, "ours": ours, "naive": {}}
-        row.update(float32=None, ransac=None)
+        row = {
+            "frames": frames,
+            "jobs": args.jobs,
+            "raw": raw,
+            "ours": ours,
+            "naive": {},
+            "float32": None,
+            "ransac": None,
+        }
         if f32:
             row["float32"] = f32[len(f32) // 2]
             show("--matcher float32", row["float32"])

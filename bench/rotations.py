@@ -47,7 +47,7 @@ def render(name: str, frames: int, seed: int, trajectory: str, scene_options: di
     return out
 
 
-def run(raw: Path, mode: str, every: int, real: bool, ransac: str = "colmap") -> dict:
+def run(raw: Path, mode: str, every: int, real: bool, ransac: str) -> dict:
     out = ROOT / "out" / f"{raw.name}_{mode}_{ransac}"
     shutil.rmtree(out, ignore_errors=True)  # a finished dataset of the same settings would be reused
     cfg = PreprocessConfig.from_dict({"sampling": {"every": every}, "pose": {"rotations": mode, "ransac": ransac}})
@@ -82,7 +82,11 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="one seed of each kind")
     ap.add_argument("--modes", default="pairwise,graph", help="--rotations modes to run, comma-separated")
-    ap.add_argument("--ransac", default="colmap", help="--ransac engines to run side by side, comma-separated")
+    ap.add_argument(
+        "--ransac",
+        default=PreprocessConfig().pose.ransac,
+        help="--ransac engines to run side by side, comma-separated (default: preprocess's)",
+    )
     args = ap.parse_args()
     modes, engines = args.modes.split(","), args.ransac.split(",")
     seeds = (1,) if args.quick else (0, 1, 2)

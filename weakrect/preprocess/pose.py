@@ -231,21 +231,20 @@ def _usac(
     p1 = np.ascontiguousarray(points1, np.float64)
     found = _usac_run(p0, p1, K, config, stream, 1.0, config.min_num_trials)
     if found is not None:
-        ratio = found.inlier_mask.mean()
+        ratio = found[1].inlier_mask.mean()
         miss = 1.0 - ratio**5  # a minimal sample with an outlier
         needed = np.log1p(-config.confidence) / np.log(miss) if 0.0 < miss < 1.0 else 0.0
         if needed <= config.min_num_trials:
-            return found
+            return found[1]
     more = _usac_run(p0, p1, K, config, stream ^ 0x5DEECE6, config.confidence, config.max_num_trials)
-    if found is None or more is None:
-        return more or found
-    cost = [msac_cost(sampson_error_px(p0, p1, K, q.R, q.t), config.max_error_px) for q in (found, more)]
-    return more if cost[1] < cost[0] else found
+    runs = [run for run in (found, more) if run is not None]
+    return min(runs, key=lambda run: run[0])[1] if runs else None
 
 
 def _usac_run(
     p0: np.ndarray, p1: np.ndarray, K: np.ndarray, config: PoseConfig, stream: int, confidence: float, trials: int
-) -> colmap_adapter.RelativePose | None:
+) -> tuple[float, colmap_adapter.RelativePose] | None:
+    """One USAC run: the MSAC cost of its pose on every point given, and the pose."""
     params = cv2.UsacParams()
     params.sampler = cv2.SAMPLING_UNIFORM
     params.score = cv2.SCORE_METHOD_MSAC
@@ -274,5 +273,5 @@ def _usac_run(
         cost = msac_cost(errors, config.max_error_px)
         if best is None or cost < best[0]:
             best = (cost, R, t, errors <= config.max_error_px)
-    _, R, t, mask = best
-    return colmap_adapter.RelativePose(R=R, t=t, inlier_mask=mask)
+    cost, R, t, mask = best
+    return cost, colmap_adapter.RelativePose(R=R, t=t, inlier_mask=mask)
