@@ -13,10 +13,11 @@ import pytest
 from click.testing import CliRunner
 from conftest import FAST, FAST_ARGS, pairs_of
 
+import weakrect
 from weakrect.cli import main
 from weakrect.dataset import manifest as manifest_io
 from weakrect.dataset import reader, shards
-from weakrect.errors import ConfigError, InputError
+from weakrect.errors import ConfigError, DatasetError, InputError
 from weakrect.preprocess import PreprocessConfig, preprocess
 
 
@@ -241,6 +242,59 @@ def test_inspect_verifies_and_flags_damage(reference, tmp_path):
     for bad in (["--pairs", "0"], ["--pairs", "-1"], ["--sheet", str(tmp_path)]):  # refused before any work
         r = CliRunner().invoke(main, ["inspect", str(reference[0]), "--sheet", str(tmp_path / "s.png"), *bad])
         assert r.exit_code == 2 and "Invalid value" in r.output, bad
+
+
+def _flip_byte(path, offset):
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0x04
+    path.write_bytes(bytes(data))
+
+
+def test_checksums_catch_a_flipped_byte_that_would_read_as_data(reference, tmp_path):
+    """One flipped bit in an lzf-compressed image, or in a stored rotation, is found by inspect (exit 1);
+    written without checksums (as shards were before), the same damage reads back as other data."""
+    out = tmp_path / "ds"
+    shutil.copytree(reference[0], out)
+    r = CliRunner().invoke(main, ["inspect", str(out)])
+    assert r.exit_code == 0 and "every byte matching its checksum" in r.output, r.output
+    victim = next(p for p in sorted((out / "shards").glob("*.h5")) if shards.read_unit_attrs(p)["kept_pairs"] > 0)
+    with h5py.File(victim, "r") as f:
+        group = shards.pair_groups(f)[0]
+        pair = shards.read_pair(f, group)
+        assert f[group]["image0"].fletcher32 and shards.has_checksums(f, group)
+        chunk = f[group]["image1"].id.get_chunk_info(0)
+    original = victim.read_bytes()
+    rotation = original.find(pair["R"].tobytes())
+    assert rotation > 0  # stored compact, in its (checksummed) object header
+    for offset in (chunk.byte_offset + chunk.size // 2, rotation + 3):
+        victim.write_bytes(original)
+        _flip_byte(victim, offset)
+        r = CliRunner().invoke(main, ["inspect", str(out)])
+        assert r.exit_code == 1 and victim.name in r.output, (offset, r.output)
+        # and a reader refuses it, typed, naming the shard (the dataset closed on the way out: HDF5 would
+        # serve the next open of the same file from this one's cache)
+        with pytest.raises(DatasetError, match=victim.name), weakrect.open_dataset(out) as ds:
+            for i in range(len(ds)):
+                ds[i]
+    # the control: the same arrays written the old way, without checksums, and the same flips
+    plain = tmp_path / "plain.h5"
+    with h5py.File(plain, "w") as f:
+        g = f.create_group("pairs/000000")
+        g.create_dataset("image1", data=pair["image1"], chunks=pair["image1"].shape, compression="lzf")
+        g.create_dataset("R", data=pair["R"])
+        chunk = g["image1"].id.get_chunk_info(0)
+    good = plain.read_bytes()
+    _flip_byte(plain, good.find(pair["R"].tobytes()) + 3)
+    with h5py.File(plain, "r") as f:
+        damaged = f["pairs/000000/R"][()]  # reads without complaint
+    assert not np.array_equal(damaged, pair["R"]) and np.abs(damaged - pair["R"]).max() > 0
+    plain.write_bytes(good)
+    _flip_byte(plain, chunk.byte_offset + chunk.size // 2)
+    try:
+        with h5py.File(plain, "r") as f:
+            assert not np.array_equal(f["pairs/000000/image1"][()], pair["image1"])  # silently other pixels
+    except OSError:
+        pass  # or lzf itself notices, depending on where the bit falls
 
 
 def test_a_manifests_config_fed_back_reuses_every_shard(small_synthetic, tmp_path):

@@ -52,10 +52,17 @@ def inspect_command(dataset: str, sheet: str | None, num_pairs: int) -> None:
         for problem in report["problems"]:
             ui.echo(f"problem: {problem}", err=True, style="red")
         raise DatasetError(f"{dataset}: {len(report['problems'])} problem(s) found; {report['pairs']} readable pairs")
+    unchecked = report["pairs"] - report["checksummed_pairs"]
     ui.echo(
-        f"verified: {report['pairs']} pairs in {len(report['manifest']['shards'])} shard(s), all complete",
+        f"verified: {report['pairs']} pairs in {len(report['manifest']['shards'])} shard(s), all complete"
+        + (", every byte matching its checksum" if not unchecked else ""),
         style="bold green",
     )
+    if unchecked:
+        ui.echo(
+            f"{unchecked} pair(s) were written without checksums (before weakrect stored them): a damaged byte "
+            "in their images or arrays can read as data; preprocess them again to have them checked"
+        )
     if sheet:
         with ui.status(f"drawing a contact sheet of {num_pairs} pairs"):
             n = contact_sheet(dataset, sheet, num_pairs)

@@ -10,6 +10,13 @@ chunk per image so a loader reads a pair with two chunk reads), ``K``, ``R``, ``
 ``R1`` (float64) and the attributes ``sequence``, ``frame0``, ``frame1``, ``num_inliers``.
 weakrect adds ``H0``, ``H1`` (source pixel -> stored pixel homographies, after undistortion) and
 ``K_source`` so that ground truth can be carried into the stored images.
+
+Every byte of a pair is checksummed, so damage is found on reading instead of passing as data: each
+image chunk carries HDF5's Fletcher-32 filter, and the small arrays are stored compact, inside their
+object headers, which the file format written (HDF5 1.10's, readable by every HDF5 since 1.10, 2016)
+checksums together with the attributes and the groups. Without them a flipped byte in an
+lzf-compressed image decoded silently to a wrong image. Shards written before carry no checksums and
+read as before.
 """
 
 from __future__ import annotations
@@ -38,6 +45,21 @@ REQUIRED_ATTRS = ("sequence", "frame0", "frame1", "num_inliers")
 
 
 COMPRESSION = {"lzf": ("lzf", None), "gzip": ("gzip", 1), "none": (None, None)}
+# the file format's bounds: 1.10's object headers carry checksums; the upper bound keeps the shards
+# readable by HDF5 1.10 and later whatever HDF5 writes them
+LIBVER = ("v110", "v110")
+
+
+def _compact() -> h5py.h5p.PropDCID:
+    """Dataset creation properties for a small array stored in its object header (checksummed)."""
+    dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+    dcpl.set_layout(h5py.h5d.COMPACT)
+    return dcpl
+
+
+def has_checksums(h5: h5py.File, group: str) -> bool:
+    """Whether a pair's images carry Fletcher-32 checksums (shards written since they were added)."""
+    return bool(h5[group]["image0"].fletcher32)
 
 
 @dataclass(frozen=True)
@@ -86,7 +108,7 @@ def write_shard(
     filter_, level = COMPRESSION[compression]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic.atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+    with atomic.atomic_path(path) as tmp, h5py.File(tmp, "w", libver=LIBVER) as f:
         f.attrs["format"] = FORMAT
         f.attrs["version"] = VERSION
         f.attrs["unit"] = json.dumps(attrs, sort_keys=True)
@@ -95,11 +117,13 @@ def write_shard(
             g = root.create_group(f"{i:06d}")
             for name in ("image0", "image1"):
                 img = np.ascontiguousarray(getattr(p, name), dtype=np.uint8)
-                g.create_dataset(name, data=img, chunks=img.shape, compression=filter_, compression_opts=level)
+                g.create_dataset(
+                    name, data=img, chunks=img.shape, compression=filter_, compression_opts=level, fletcher32=True
+                )
             for name in _ARRAYS:
                 value = getattr(p, name)
                 if value is not None:
-                    g.create_dataset(name, data=np.asarray(value, dtype=np.float64))
+                    g.create_dataset(name, data=np.asarray(value, dtype=np.float64), dcpl=_compact())
             g.attrs["sequence"] = p.sequence
             g.attrs["frame0"] = p.frame0
             g.attrs["frame1"] = p.frame1
@@ -127,15 +151,24 @@ def pair_groups(h5: h5py.File) -> list[str]:
         if isinstance(obj, h5py.Group) and "image0" in obj:
             found.append("pairs/" + name)
 
-    h5["pairs"].visititems(visit)
+    try:
+        h5["pairs"].visititems(visit)
+    except (RuntimeError, KeyError) as exc:  # h5py's visit reports a failed header checksum so
+        raise DatasetError(f"{h5.filename}: its groups are damaged ({exc})") from exc
     return sorted(found)
 
 
 def read_pair(h5: h5py.File, group: str) -> dict[str, Any]:
-    """Read one pair group into a dict of arrays and attributes (numpy arrays, python scalars)."""
-    g = h5[group]
-    out: dict[str, Any] = {name: g[name][()] for name in g}
-    for key, value in g.attrs.items():
+    """Read one pair group into a dict of arrays and attributes (numpy arrays, python scalars).
+
+    Raises DatasetError naming the pair when it does not read back (a failed checksum among them)."""
+    try:
+        g = h5[group]
+        out: dict[str, Any] = {name: g[name][()] for name in g}
+        attrs = dict(g.attrs.items())
+    except (OSError, KeyError, RuntimeError) as exc:
+        raise DatasetError(f"{h5.filename}: pair {group} is damaged or incomplete ({exc})") from exc
+    for key, value in attrs.items():
         if isinstance(value, bytes):
             value = value.decode()
         elif isinstance(value, np.ndarray) and value.ndim == 0 or isinstance(value, np.generic):

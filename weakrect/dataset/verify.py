@@ -1,5 +1,6 @@
-"""Checking a dataset end to end (every shard opens, every pair reads completely, counts match the
-manifest) and drawing a contact sheet of sample pairs (what `weakrect inspect` shows)."""
+"""Checking a dataset end to end (every shard opens, every pair reads completely and, where the shard
+carries checksums, matches them; counts match the manifest) and drawing a contact sheet of sample
+pairs (what `weakrect inspect` shows)."""
 
 from __future__ import annotations
 
@@ -20,13 +21,15 @@ from .reader import iter_pair_refs
 def verify(dataset: str | Path) -> dict[str, Any]:
     """Open every shard and read every pair completely; compare counts with the manifest.
 
-    Returns ``{"manifest": ..., "pairs": N, "problems": [str, ...]}``; raises DatasetError only
-    when the manifest itself is missing or unreadable.
+    Returns ``{"manifest": ..., "pairs": N, "checksummed_pairs": M, "problems": [str, ...]}``: the
+    ``M`` pairs whose every byte was checked against HDF5's checksums (shards written before they were
+    added have none, and a damaged byte there can read as data). Raises DatasetError only when the
+    manifest itself is missing or unreadable.
     """
     dataset = Path(dataset)
     manifest = load_manifest(dataset)
     problems: list[str] = []
-    total = 0
+    total = checksummed = 0
     for entry in manifest.get("shards", []):
         path = dataset / entry["path"]
         expected = int(entry.get("num_pairs", 0))
@@ -38,15 +41,17 @@ def verify(dataset: str | Path) -> dict[str, Any]:
                 groups = shards.pair_groups(f)
                 for group in groups:
                     _check_pair(f, group)
+                summed = sum(shards.has_checksums(f, group) for group in groups)
         except (OSError, KeyError, ValueError, DatasetError) as exc:
             problems.append(f"{entry['path']}: unreadable ({exc})")
             continue
         if len(groups) != expected:
             problems.append(f"{entry['path']}: {len(groups)} pairs, manifest says {expected}")
         total += len(groups)
+        checksummed += summed
     if total != int(manifest.get("num_pairs", total)) and not problems:
         problems.append(f"{total} pairs in the shards, manifest says {manifest['num_pairs']}")
-    return {"manifest": manifest, "pairs": total, "problems": problems}
+    return {"manifest": manifest, "pairs": total, "checksummed_pairs": checksummed, "problems": problems}
 
 
 def _check_pair(f: h5py.File, group: str) -> None:
@@ -54,11 +59,15 @@ def _check_pair(f: h5py.File, group: str) -> None:
     for name in shards.REQUIRED_DATASETS:
         if name not in g:
             raise DatasetError(f"{group} lacks {name}")
-    a, b = g["image0"][()], g["image1"][()]  # reads (and decompresses) every byte
+    try:  # read (and decompress) every byte, checking it against its checksum where the shard has them
+        values = {name: g[name][()] for name in g if isinstance(g[name], h5py.Dataset)}
+    except (OSError, KeyError) as exc:  # a data checksum fails with OSError, a header's with KeyError
+        raise DatasetError(f"{group}: damaged, a stored array does not read back ({exc})") from exc
+    a, b = values["image0"], values["image1"]
     if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3 or a.shape != b.shape:
         raise DatasetError(f"{group}: images are not matching uint8 HxWx3")
     for name, shape in (("K", (3, 3)), ("R", (3, 3)), ("t", (3,)), ("R0", (3, 3)), ("R1", (3, 3))):
-        value = g[name][()]
+        value = values[name]
         if value.shape != shape or not np.all(np.isfinite(value)):
             raise DatasetError(f"{group}: {name} is not a finite {shape} array")
     for attr in shards.REQUIRED_ATTRS:
