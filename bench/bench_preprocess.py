@@ -202,6 +202,12 @@ def table(rows: list[dict]) -> None:
     cell(f"weakrect --jobs {rows[0]['jobs']}, pairs/s", lambda r: rate(r["ours"]))
     cell("  matcher", lambda r: r["ours"]["matcher"])
     cell("  same, --matcher float32", lambda r: rate(r["float32"]))
+    # what the measured stage CPU would allow, spread perfectly over the cores with no start-up, no
+    # idle core and no main-process work: an upper bound on the default's speed at today's stages
+    cell(
+        "  ceiling: stage CPU / cores",
+        lambda r: f"{r['ours']['pairs'] * r['jobs'] / sum(r['ours']['timings'].values()):.2f}",
+    )
     if any(r["ransac"] for r in rows):
         cell("  same, the other --ransac", lambda r: rate(r["ransac"]))
     for threads, label in NAIVE.items():
@@ -213,6 +219,10 @@ def table(rows: list[dict]) -> None:
                 f"{r['ours']['pairs_per_s'] / r['naive'][t]['pairs_per_s']:.1f}x" if t in r["naive"] else "-"
             ),
         )
+    cell(
+        "10x naive (OpenCV threads) needs",
+        lambda r: f"{10 * r['naive'][0]['pairs_per_s']:.2f}" if 0 in r["naive"] else "-",
+    )
     cell("residual weakrect, deg", lambda r: residual(r["ours"]))
     cell("residual float32 matcher, deg", lambda r: residual(r["float32"]))
     if any(r["ransac"] for r in rows):
