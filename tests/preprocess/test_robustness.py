@@ -276,6 +276,22 @@ def test_checksums_catch_a_flipped_byte_that_would_read_as_data(reference, tmp_p
         with pytest.raises(DatasetError, match=victim.name), weakrect.open_dataset(out) as ds:
             for i in range(len(ds)):
                 ds[i]
+    # a shard written before checksums were stored still reads; inspect says how many pairs it could not check
+    victim.write_bytes(original)
+    with h5py.File(victim, "r") as f:
+        pairs = [shards.read_pair(f, g) for g in shards.pair_groups(f)]
+        root_attrs = dict(f.attrs)
+    with h5py.File(victim, "w") as f:
+        f.attrs.update(root_attrs)
+        for i, p in enumerate(pairs):
+            g = f.create_group(f"pairs/{i:06d}")
+            for name, value in p.items():
+                if isinstance(value, np.ndarray):
+                    g.create_dataset(name, data=value, **({"chunks": value.shape} if value.ndim == 3 else {}))
+                else:
+                    g.attrs[name] = value
+    r = CliRunner().invoke(main, ["inspect", str(out)])
+    assert r.exit_code == 0 and f"{len(pairs)} pair(s) were written without checksums" in r.output, r.output
     # the control: the same arrays written the old way, without checksums, and the same flips
     plain = tmp_path / "plain.h5"
     with h5py.File(plain, "w") as f:

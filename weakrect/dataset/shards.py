@@ -153,7 +153,7 @@ def pair_groups(h5: h5py.File) -> list[str]:
 
     try:
         h5["pairs"].visititems(visit)
-    except (RuntimeError, KeyError) as exc:  # h5py's visit reports a failed header checksum so
+    except (RuntimeError, KeyError) as exc:  # a failed header checksum, as h5py reports it in a visit
         raise DatasetError(f"{h5.filename}: its groups are damaged ({exc})") from exc
     return sorted(found)
 
