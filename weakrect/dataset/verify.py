@@ -39,9 +39,7 @@ def verify(dataset: str | Path) -> dict[str, Any]:
         try:
             with h5py.File(path, "r") as f:
                 groups = shards.pair_groups(f)
-                for group in groups:
-                    _check_pair(f, group)
-                summed = sum(shards.has_checksums(f, group) for group in groups)
+                summed = sum(_check_pair(f, group) for group in groups)
         except (OSError, KeyError, ValueError, DatasetError) as exc:
             problems.append(f"{entry['path']}: unreadable ({exc})")
             continue
@@ -54,15 +52,15 @@ def verify(dataset: str | Path) -> dict[str, Any]:
     return {"manifest": manifest, "pairs": total, "checksummed_pairs": checksummed, "problems": problems}
 
 
-def _check_pair(f: h5py.File, group: str) -> None:
+def _check_pair(f: h5py.File, group: str) -> bool:
+    """Raise DatasetError unless the pair is complete and reads back; return whether its bytes were
+    checked against stored checksums."""
     g = f[group]
     for name in shards.REQUIRED_DATASETS:
         if name not in g:
             raise DatasetError(f"{group} lacks {name}")
-    try:  # read (and decompress) every byte, checking it against its checksum where the shard has them
-        values = {name: g[name][()] for name in g if isinstance(g[name], h5py.Dataset)}
-    except (OSError, KeyError) as exc:  # a data checksum fails with OSError, a header's with KeyError
-        raise DatasetError(f"{group}: damaged, a stored array does not read back ({exc})") from exc
+    # reads (and decompresses) every byte, checking it against its checksum where the shard has them
+    values = shards.read_pair(f, group)
     a, b = values["image0"], values["image1"]
     if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3 or a.shape != b.shape:
         raise DatasetError(f"{group}: images are not matching uint8 HxWx3")
@@ -73,6 +71,7 @@ def _check_pair(f: h5py.File, group: str) -> None:
     for attr in shards.REQUIRED_ATTRS:
         if attr not in g.attrs:
             raise DatasetError(f"{group} lacks the attribute {attr}")
+    return shards.has_checksums(f, group)
 
 
 def contact_sheet(dataset: str | Path, out_png: str | Path, num_pairs: int = 8, seed: int = 0, guides: int = 8) -> int:
