@@ -375,7 +375,7 @@ def test_pair_dataset_sources_and_augmentation(dataset):
 def test_rectify_pair_is_the_pipelines_pair(seven_scenes, tmp_path):
     """The same real pair through preprocess and through rectify_pair: the same pose, the same
     stored frames, bit for bit."""
-    from weakrect.preprocess.worker import _pair_seed
+    from weakrect.preprocess.sampling import pair_seed
 
     seq = tmp_path / "raw" / "kitchen"
     seq.mkdir(parents=True)
@@ -391,7 +391,7 @@ def test_rectify_pair_is_the_pipelines_pair(seven_scenes, tmp_path):
         num_inliers = int(f[group].attrs["num_inliers"])
     K = load_intrinsics_file(seq / "camera-intrinsics.txt")
     images = [read_frame_strict(seq / n) for n in names]
-    result = weakrect.rectify_pair(*images, K, config=cfg, seed=_pair_seed("kitchen", *names))
+    result = weakrect.rectify_pair(*images, K, config=cfg, seed=pair_seed("kitchen", *names))
     assert result.kept and result.reason is None
     assert np.array_equal(result.R, stored["R"]) and np.array_equal(result.t, stored["t"])
     assert np.array_equal(result.image0, stored["image0"]) and np.array_equal(result.image1, stored["image1"])

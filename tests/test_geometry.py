@@ -119,6 +119,31 @@ def test_pose_from_essential_picks_the_decomposition_in_front_on_a_short_baselin
     assert opencv_wrong >= 5  # the case the closed form is there for
 
 
+def test_pose_from_essential_on_identical_frames_is_the_identity_not_the_twisted_pair():
+    """Identical frames (a static camera, a duplicated frame) match every point to itself: any
+    ``E = [t]x`` fits, and its decompositions are R = I and the twisted pair, 180 deg about t. The
+    parallel rays of R = I fix no depth; counted as behind both cameras, they handed the pose to the
+    180-degree rotation (whose "parallax" then passed the filter and turned both stored frames)."""
+    rng = np.random.default_rng(3)
+    K = np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]])
+    p = rng.uniform([0, 0], [640, 480], (500, 2))
+    for _ in range(10):
+        t = rng.normal(size=3)
+        E = geometry.skew(t / np.linalg.norm(t))
+        for sign in (1.0, -1.0):
+            R_, _, in_front = geometry.pose_from_essential(sign * E, p, p, K)
+            assert geometry.rotation_angle_deg(R_) < 1e-9 and in_front == 500
+    # a pose with parallax is untouched by the parallel-ray rule: still the one in front
+    R = random_rotation(rng, 3)
+    t = np.array([0.01, 0.0, 0.002])
+    X0 = rng.uniform([-2, -1.5, 2], [2, 1.5, 6], (300, 3))
+    x0, x1 = X0 @ K.T, (X0 @ R.T + t) @ K.T
+    R_, _, in_front = geometry.pose_from_essential(
+        geometry.skew(t / np.linalg.norm(t)) @ R, x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:], K
+    )
+    assert geometry.rotation_angle_deg(R_ @ R.T) < 1e-6 and in_front == 300
+
+
 @pytest.mark.parametrize("ransac", ["colmap", "opencv"])
 def test_estimate_pose_recovers_rotation_with_outliers(ransac):
     rng = np.random.default_rng(2)

@@ -257,13 +257,18 @@ def pose_from_essential(
     for R in (U @ W @ Vt, U @ W.T @ Vt):
         a = x0 @ R.T  # R x0 per point
         aa, ab, bb = (a * a).sum(1), (a * x1).sum(1), (x1 * x1).sum(1)
-        det = np.where(np.abs(aa * bb - ab * ab) > 1e-15, aa * bb - ab * ab, np.inf)
+        gram = aa * bb - ab * ab
+        # rays that R makes parallel (no parallax: a point at infinity) fix no depth; they are in
+        # front of both cameras when they point the same way. Identical frames (a static camera) have
+        # only such points: counted as behind, they would hand the pose to the twisted 180-degree pair
+        parallel = gram <= 1e-15 * aa * bb
+        det = np.where(parallel, np.inf, gram)
         for t in (U[:, 2], -U[:, 2]):
             # normal equations of [R x0, -x1] [z0, z1]^T = -t
             r0, r1 = -(a @ t), x1 @ t
             z0 = (bb * r0 + ab * r1) / det
             z1 = (ab * r0 + aa * r1) / det
-            count = int(np.count_nonzero((z0 > 0) & (z1 > 0)))
+            count = int(np.count_nonzero(np.where(parallel, ab > 0, (z0 > 0) & (z1 > 0))))
             if best is None or count > best[2]:
                 best = (R, t / np.linalg.norm(t), count)
     return best

@@ -35,12 +35,32 @@ _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 _NUMBER = re.compile(r"(\d+(?:\.\d+)?)")
 
 
+_INTEGER = re.compile(r"(\d+)")
+
+
 def natural_key(name: str) -> list:
     """Sort key that orders ``frame2`` before ``frame10``, and names that hold decimal numbers by their
     value: time stamps written to varying precision (``1305031102.1`` after ``1305031102.0333333``, as
     Python's ``str(float)`` and many exporters write them) stay in time order."""
     parts = _NUMBER.split(name)
     return [Decimal(part) if i % 2 else part.lower() for i, part in enumerate(parts)]
+
+
+def _integer_key(name: str) -> list:
+    parts = _INTEGER.split(name)
+    return [int(part) if i % 2 else part.lower() for i, part in enumerate(parts)]
+
+
+def natural_order(names) -> list[str]:
+    """``names`` in natural order (:func:`natural_key`), unless reading their numbers as decimals makes
+    two names equal: ``GX010023.1.jpg`` and ``GX010023.10.jpg`` (ffmpeg's ``%d`` after a clip name
+    that ends in digits) are frame indices, not time stamps, and then every number is read as a whole
+    number (``.2`` before ``.10``). Names equal under either key keep their plain string order, so the
+    order never depends on how the file system lists a folder."""
+    names = sorted(names)
+    keys = [tuple(natural_key(n)) for n in names]
+    key = natural_key if len(set(keys)) == len(keys) else _integer_key
+    return sorted(names, key=key)
 
 
 def is_frame_name(name: str) -> bool:
@@ -50,8 +70,10 @@ def is_frame_name(name: str) -> bool:
 
 
 def is_frame_file(path: Path) -> bool:
-    """Whether a file is a colour frame: an image that is not a depth map, mask or similar."""
-    return path.suffix.lower() in FRAME_EXTS and not _NON_COLOUR.search(path.stem)
+    """Whether a file is a colour frame: an image that is not a depth map, mask or similar, nor hidden
+    (``.name``: among them the ``._frame.jpg`` resource forks macOS writes beside every file on exFAT,
+    FAT and network shares)."""
+    return path.suffix.lower() in FRAME_EXTS and not path.name.startswith(".") and not _NON_COLOUR.search(path.stem)
 
 
 def frame_names(folder: Path) -> list[str]:
@@ -60,7 +82,7 @@ def frame_names(folder: Path) -> list[str]:
         entries = [p for p in folder.iterdir() if p.is_file() and is_frame_file(p)]
     except OSError as exc:
         raise InputError(f"cannot list {folder}: {exc}") from exc
-    return sorted((p.name for p in entries), key=natural_key)
+    return natural_order(p.name for p in entries)
 
 
 def safe_stem(name: str, fallback: str = "seq") -> str:

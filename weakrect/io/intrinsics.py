@@ -22,6 +22,18 @@ def find_intrinsics_file(seq_path: Path, kind: str) -> Path | None:
     return next((c for c in candidates if c.is_file()), None)
 
 
+def conflicting_intrinsics_files(seq_path: Path, kind: str) -> list[Path]:
+    """The sequence folder's intrinsics files (``cam.txt`` and ``camera-intrinsics.txt``) when both
+    exist and give different matrices (empty otherwise): :func:`find_intrinsics_file` would take the
+    first silently, and two calibrations in one folder are a mistake to be told about."""
+    folder = seq_path if kind == "frames" else seq_path.parent
+    files = [folder / n for n in INTRINSICS_NAMES if (folder / n).is_file()]
+    if len(files) < 2:
+        return []
+    first, *others = (load_intrinsics_file(f) for f in files)
+    return files if any(not np.allclose(first, K, rtol=1e-9, atol=1e-9) for K in others) else []
+
+
 def kitti_calib_for(seq_path: Path) -> tuple[Path, str] | None:
     """A KITTI odometry camera folder's calibration: for frames in ``image_N/`` beside a
     ``calib.txt``, that file and its projection line ``PN`` (whose left 3x3 is the camera's K);

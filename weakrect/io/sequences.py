@@ -14,11 +14,19 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..errors import InputError
-from .frames import FRAME_EXTS, NON_COLOUR_DIRS, frame_names, is_frame_file, is_frame_name, natural_key
-from .intrinsics import find_intrinsics_file, kitti_calib_for, load_intrinsics_file, read_kitti_calib
+from .frames import FRAME_EXTS, NON_COLOUR_DIRS, frame_names, is_frame_file, is_frame_name, natural_key, natural_order
+from .intrinsics import (
+    INTRINSICS_NAMES,
+    conflicting_intrinsics_files,
+    find_intrinsics_file,
+    kitti_calib_for,
+    load_intrinsics_file,
+    read_kitti_calib,
+)
 from .video import VIDEO_EXTS, is_video_file
 
 log = logging.getLogger("weakrect")
@@ -37,19 +45,49 @@ class Sequence:
     distortion: np.ndarray | None = None
 
 
+# Folders that file servers and archivers write beside a user's files: Synology's thumbnails
+# (``@eaDir/``, real JPEGs), its and QNAP's recycle bins and snapshots, a zip's ``__MACOSX/``, Windows'.
+SYSTEM_DIRS = frozenset({"@eaDir", "#recycle", "#snapshot", "@Recycle", "@Recently-Snapshot", "__MACOSX"})
+SYSTEM_DIRS |= {"$RECYCLE.BIN", "System Volume Information"}
+
+
+def _visible_dirs(dirnames: list[str]) -> list[str]:
+    """Sub-folders worth walking, in natural order: not hidden (``.name``) nor a file server's own."""
+    return sorted((d for d in dirnames if not d.startswith(".") and d not in SYSTEM_DIRS), key=natural_key)
+
+
+def _walk(root: Path) -> Iterator[tuple[str, list[str], list[str]]]:
+    """``os.walk(root, followlinks=True)`` that enters each real folder once: a link back to a folder
+    already walked (``seq/up -> ..``) is skipped, not followed until the path is too long. The caller
+    may prune ``dirnames`` as with ``os.walk``."""
+    seen = {os.path.realpath(root)}
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+        yield dirpath, dirnames, filenames
+        kept = []
+        for d in dirnames:
+            real = os.path.realpath(os.path.join(dirpath, d))
+            if real in seen:
+                log.warning("not walking %s again: it leads to %s, already walked", Path(dirpath) / d, real)
+            else:
+                seen.add(real)
+                kept.append(d)
+        dirnames[:] = kept
+
+
 def walk_folders(
     root: Path, prune: Callable[[Path], bool] | None = None, skipped: list[Path] | None = None
 ) -> Iterator[tuple[Path, list[str]]]:
     """``(folder, file names)`` of ``root`` and every folder below it, in natural order, following
-    links; hidden folders and non-colour ones (``depth/``, ``mask/``, ...) are skipped, and so are the
-    subfolders of a folder for which ``prune(folder)`` is true. The non-colour folders skipped are
-    appended to ``skipped`` when it is given, in the order they are met."""
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+    links (each real folder once); hidden folders, file servers' own (``@eaDir/``, ...) and non-colour
+    ones (``depth/``, ``mask/``, ...) are skipped, and so are the subfolders of a folder for which
+    ``prune(folder)`` is true. The non-colour folders skipped are appended to ``skipped`` when it is
+    given, in the order they are met."""
+    for dirpath, dirnames, filenames in _walk(root):
         here = Path(dirpath)
         if prune is not None and prune(here):
             dirnames[:] = []
         else:
-            visible = sorted((d for d in dirnames if not d.startswith(".")), key=natural_key)
+            visible = _visible_dirs(dirnames)
             dirnames[:] = [d for d in visible if not NON_COLOUR_DIRS.match(d)]
             if skipped is not None:
                 skipped += [here / d for d in visible if NON_COLOUR_DIRS.match(d)]
@@ -58,8 +96,25 @@ def walk_folders(
 
 def sequence_name(path: Path, root: Path | None) -> str:
     """A sequence's name (CONVENTIONS.md): its path relative to the input root, or its own name when
-    the input is the sequence itself."""
-    return path.name if root is None or path == root else path.relative_to(root).as_posix()
+    the input is the sequence itself (``.`` and ``..`` named by the folders they stand for, links not
+    resolved)."""
+    if root is None or path == root:
+        return Path(os.path.abspath(path)).name
+    return path.relative_to(root).as_posix()
+
+
+def _holds_colour_images(folder: Path) -> Path | None:
+    """The first image directly in ``folder`` that decodes as 8-bit, 3-channel colour (a folder of
+    depth maps or masks holds single-channel or 16-bit images), or None."""
+    try:
+        images = natural_order(p.name for p in folder.iterdir() if p.is_file() and p.suffix.lower() in FRAME_EXTS)
+    except OSError:
+        return None
+    for name in images[:1]:
+        image = cv2.imread(str(folder / name), cv2.IMREAD_UNCHANGED)
+        if image is not None and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3:
+            return folder / name
+    return None
 
 
 def walk_sequences(root: Path) -> list[tuple[Path, str]]:
@@ -67,7 +122,7 @@ def walk_sequences(root: Path) -> list[tuple[Path, str]]:
     validated: :func:`discover_sequences` validates them). The images of non-colour folders
     (``depth/``, ``mask/``, ``normal/``, ...) are never frames, but a video in one (``normal/clip.mp4``:
     a phone user's folder of clips at normal speed) is a sequence, unless its own name says it is not
-    colour (``depth.mp4``)."""
+    colour (``depth.mp4``). A skipped folder whose images are colour is named in a warning."""
     found: list[tuple[Path, str]] = []
     non_colour: list[Path] = []
     for here, filenames in walk_folders(root, skipped=non_colour):
@@ -75,9 +130,17 @@ def walk_sequences(root: Path) -> list[tuple[Path, str]]:
             found.append((here, "frames"))
         found += [(here / f, "video") for f in filenames if is_video_file(here / f)]
     for folder in non_colour:
-        for dirpath, dirnames, filenames in os.walk(folder, followlinks=True):
-            dirnames[:] = sorted((d for d in dirnames if not d.startswith(".")), key=natural_key)
+        for dirpath, dirnames, filenames in _walk(folder):
+            dirnames[:] = _visible_dirs(dirnames)
             here = Path(dirpath)
+            colour = _holds_colour_images(here)
+            if colour is not None:
+                log.warning(
+                    "skipped %s: its name marks depth maps, masks or other non-colour images, but %s is a "
+                    "colour image; rename the folder if it holds frames",
+                    here,
+                    colour.name,
+                )
             videos = (f for f in sorted(filenames, key=natural_key) if is_frame_name(f) and is_video_file(here / f))
             found += [(here / f, "video") for f in videos]
     return found
@@ -121,6 +184,11 @@ def discover_sequences(
                 continue
             else:
                 K, origin = load_intrinsics_file(cam), str(cam)
+                if cam.name in INTRINSICS_NAMES and (clash := conflicting_intrinsics_files(path, kind)):
+                    raise InputError(
+                        f"{path}: {' and '.join(f.name for f in clash)} give different intrinsics; keep the right "
+                        f"one, or pass --intrinsics"
+                    )
         frames = frame_names(path) if kind == "frames" else []
         sequences.append(
             Sequence(
@@ -133,6 +201,7 @@ def discover_sequences(
                 distortion=distortion,
             )
         )
+    _refuse_name_clashes(sequences)
     if replaced:
         log.warning("--intrinsics replaces the intrinsics file of %d sequence(s), e.g. %s", len(replaced), replaced[0])
     if missing:
@@ -144,3 +213,18 @@ def discover_sequences(
             f"calib.txt beside it), or pass --intrinsics fx,fy,cx,cy or --intrinsics FILE"
         )
     return sequences
+
+
+def _refuse_name_clashes(sequences: list[Sequence]) -> None:
+    """InputError when two sequences would share a name (the root's own frames, named as the root,
+    beside a sub-folder of the same name): their pairs would share a shard, one overwriting the other."""
+    by_name: dict[str, list[Path]] = {}
+    for s in sequences:
+        by_name.setdefault(s.name, []).append(s.path)
+    clashes = {name: paths for name, paths in by_name.items() if len(paths) > 1}
+    if clashes:
+        listed = "; ".join(f"{name!r}: {', '.join(str(p) for p in paths)}" for name, paths in clashes.items())
+        raise InputError(
+            f"sequences would share a name (and so their shards): {listed}; move the input root's own frames "
+            f"into a sub-folder, or rename one of them"
+        )

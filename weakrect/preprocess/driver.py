@@ -35,7 +35,7 @@ from ..dataset import shards
 from ..dataset.manifest import write_manifest
 from ..errors import InputError, WeakrectError
 from ..io import video
-from ..io.frames import check_frame_size, image_size_from_header
+from ..io.frames import image_size_from_header
 from ..io.intrinsics import OFF_CENTRE, SCALE_K_HINT, off_centre, principal_point_outside
 from ..io.sequences import Sequence, discover_sequences
 from . import graph, output
@@ -100,18 +100,34 @@ def plan_sequences(seqs: list[Sequence], every: int) -> list[SequencePlan]:
         if seq.kind == "frames":
             names = [seq.frames[i] for i in key_frame_indices(len(seq.frames), every)]
             paths = [seq.path / n for n in names]
-            size = None
+            sizes: dict[tuple[int, int], list[Path]] = {}
             for path in paths:
                 got = image_size_from_header(path)
-                if got is None:
-                    continue  # decoded later; a corrupt frame is skipped with a warning
-                check_frame_size(path, got, size, seq.name)
-                size = size or got
+                if got is not None:  # else decoded later; a corrupt frame is skipped with a warning
+                    sizes.setdefault(got, []).append(path)
+            _refuse_mixed_sizes(seq.name, sizes)
+            size = next(iter(sizes), None)
             plans.append(SequencePlan(seq, names, paths, len(seq.frames), size))
         else:
             plans.append(SequencePlan(seq, [], [], 0, video.probe_video_size(seq.path)))
     _check_principal_points(plans)
     return plans
+
+
+def _refuse_mixed_sizes(sequence: str, sizes: dict[tuple[int, int], list[Path]]) -> None:
+    """InputError (mixed frame sizes) naming each size of a sequence's key frames, the most common
+    first, with how many key frames have it and the odd ones' files."""
+    if len(sizes) < 2:
+        return
+    ranked = sorted(sizes.items(), key=lambda item: -len(item[1]))
+    listed = "; ".join(
+        f"{len(paths)} {w}x{h} ({', '.join(p.name for p in paths[:3])}{', ...' if len(paths) > 3 else ''})"
+        for (w, h), paths in ranked
+    )
+    raise InputError(
+        f"sequence {sequence!r} has mixed frame sizes among its key frames: {listed}; "
+        f"every frame of a sequence must have its camera's size"
+    )
 
 
 def _check_principal_points(plans: list[SequencePlan]) -> None:

@@ -151,6 +151,7 @@ def hints(totals: dict[str, Any], config: PreprocessConfig, image_sizes: list[tu
     if reason == filters.LOW_PARALLAX:
         return [
             f"{share} were rejected for too little translation: the key frames are too close for the "
-            f"motion, take them further apart, --every {2 * config.sampling.every}"
+            f"motion, take them further apart, --every {2 * config.sampling.every} (unless the camera stood "
+            f"still: a tripod, or frames repeated when a clip was extracted at a higher frame rate)"
         ]
     return []

@@ -2,10 +2,19 @@
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 from typing import ClassVar
 
 from ..config import check, setting
+
+
+def pair_seed(sequence: str, frame0: str, frame1: str, seed: int | None = None) -> int:
+    """A pair's own random seed (31 bits), from its sequence's and frames' names, so that a pair is
+    measured the same whatever else is in the input and in whatever order it runs. ``preprocess``
+    seeds each pair's RANSAC with it; ``stats`` passes its ``--seed`` as ``seed``."""
+    key = f"{sequence}\0{frame0}\0{frame1}" if seed is None else f"{seed}\0{sequence}\0{frame0}\0{frame1}"
+    return zlib.crc32(key.encode()) & 0x7FFFFFFF
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,6 @@ or a unit's candidate pairs through matching, pose, filter and rectification int
 from __future__ import annotations
 
 import time
-import zlib
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +17,7 @@ from ..io.frames import check_frame_size, read_frame
 from . import features, filters, graph, matching, pair
 from .config import PreprocessConfig
 from .matching import MatchingConfig
-from .sampling import Unit
+from .sampling import Unit, pair_seed
 
 
 @dataclass
@@ -57,10 +56,6 @@ class FeatureTask:
     config: MatchingConfig
     feature_cache: str
     matcher: str = "float32"
-
-
-def _pair_seed(sequence: str, frame0: str, frame1: str) -> int:
-    return zlib.crc32(f"{sequence}\0{frame0}\0{frame1}".encode()) & 0x7FFFFFFF
 
 
 def run_task(task: UnitTask | FeatureTask) -> dict[str, Any]:
@@ -189,7 +184,7 @@ def run_unit(task: UnitTask) -> dict[str, Any]:
         if task.phase == "warp":
             t0 = time.perf_counter()
             R_graph = task.graph_rotations.get((i, j)) if task.graph_rotations else None
-            seed = _pair_seed(unit.sequence, task.key_names[i], task.key_names[j])
+            seed = pair_seed(unit.sequence, task.key_names[i], task.key_names[j])
             pose, reason = pair.graph_pose(view, R_graph, task.K, task.config, seed)
             timings["pose"] += time.perf_counter() - t0
         else:
@@ -238,5 +233,5 @@ def _two_view(task: UnitTask, i: int, j: int, frames: _Frames, timings: Counter)
     if f0 is None or f1 is None:
         empty = np.zeros((0, 2))
         return pair.TwoView(0, empty, empty, reason=filters.CORRUPT_FRAME)
-    seed = _pair_seed(task.unit.sequence, task.key_names[i], task.key_names[j])
+    seed = pair_seed(task.unit.sequence, task.key_names[i], task.key_names[j])
     return pair.two_view(f0, f1, task.K, task.distortion, task.image_size, task.config, seed, task.matcher, timings)

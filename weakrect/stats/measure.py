@@ -69,7 +69,7 @@ from ..preprocess.matching import MatchingConfig, extract_features, match_pair
 from ..preprocess.output import RUN_FILE, STATE_DIR, WORK_DIR
 from ..preprocess.pose import PoseConfig, estimate_pose
 from ..preprocess.rectify import undistort_points
-from ..preprocess.sampling import key_frame_indices
+from ..preprocess.sampling import key_frame_indices, pair_seed
 from .pairs import SKIP_REASONS, PairStats, SkippedPair, pair_stats
 from .summary import histogram, summarise
 
@@ -180,8 +180,12 @@ def to_source_px(flow: np.ndarray, K: np.ndarray, K_source: np.ndarray) -> np.nd
 # Per-pair measurements
 
 
-def _rng(seed: int, k: int) -> np.random.Generator:
-    return np.random.default_rng([seed, k])
+def _rng(seed: int, pair: int) -> np.random.Generator:
+    """A pair's own generator: ``pair`` is its place in its own sequence (a raw sequence's pairs) or
+    :func:`pair_seed` of its names (a dataset's), never a count over the whole input, so a pair is
+    measured the same whatever other sequences the input holds, and the same frames in two layouts
+    (7-Scenes, TUM, KITTI) the same."""
+    return np.random.default_rng([seed, pair])
 
 
 def raw_gt_pairs(seqs: list[GTSequence], every: int, num_samples: int, seed: int) -> Iterator[PairStats | SkippedPair]:
@@ -189,11 +193,9 @@ def raw_gt_pairs(seqs: list[GTSequence], every: int, num_samples: int, seed: int
     folder (the key frames of ``preprocess --every``, chosen on the frame index whatever ground truth the
     frames have), measured with their ground-truth pose and depth; a pair whose frame lacks them is
     yielded as a :class:`SkippedPair`."""
-    k = 0
     for s in seqs:
         keys = key_frame_indices(len(s.frames), every)
-        for i, j in zip(keys[:-1], keys[1:]):
-            k += 1  # the pair's own seed, whatever the pairs before it had
+        for n, (i, j) in enumerate(zip(keys[:-1], keys[1:])):
             reason = s.missing(i, j)
             if reason is not None:
                 yield SkippedPair(s.name, s.frames[i], s.frames[j], reason)
@@ -201,7 +203,7 @@ def raw_gt_pairs(seqs: list[GTSequence], every: int, num_samples: int, seed: int
             R, t = s.relative(i, j)
             depth = s.depth(i)
             valid = np.isfinite(depth) & (depth > 0)
-            pts = sample_valid_pixels(valid, num_samples, _rng(seed, k - 1))
+            pts = sample_valid_pixels(valid, num_samples, _rng(seed, n))
             d = depth[pts[:, 1].astype(int), pts[:, 0].astype(int)]
             rot, trans, kept = gt_flows(s.K, R, t, pts, d)
             parallax = constant_depth_residual(s.K, R, t, pts[kept], trans)
@@ -294,7 +296,7 @@ def dataset_gt_pairs(
     depth) is yielded as a :class:`SkippedPair`."""
     cache: dict[str, GTSequence] = {}
     dist = dataset_settings(dataset)[2]
-    for k, p in _dataset_refs(dataset, max_pairs):
+    for _, p in _dataset_refs(dataset, max_pairs):
         if "H0" not in p:
             raise DatasetError(
                 f"{dataset}: pair {p['sequence']} {p['frame0']}-{p['frame1']} has no H0 (source -> stored homography)"
@@ -317,14 +319,15 @@ def dataset_gt_pairs(
         h, w = p["image0"].shape[:2]
         depth = s.depth(i)
         valid = np.isfinite(depth) & (depth > 0)
-        src = sample_valid_pixels(valid, 0, _rng(seed, k))  # pixels of the (distorted) source frame
+        own = pair_seed(p["sequence"], p["frame0"], p["frame1"])
+        src = sample_valid_pixels(valid, 0, _rng(seed, own))  # pixels of the (distorted) source frame
         und = undistort_points(src, Ks, dist)  # H0 is defined on undistorted source pixels
         q = H0 @ np.vstack([und.T, np.ones(len(und))])
         q = (q[:2] / q[2:]).T
         inside = (q[:, 0] >= -0.5) & (q[:, 0] <= w - 0.5) & (q[:, 1] >= -0.5) & (q[:, 1] <= h - 0.5)
         src, und, q = src[inside], und[inside], q[inside]
         if num_samples and len(src) > num_samples:
-            idx = np.sort(_rng(seed, k).choice(len(src), size=num_samples, replace=False))
+            idx = np.sort(_rng(seed, own).choice(len(src), size=num_samples, replace=False))
             src, und, q = src[idx], und[idx], q[idx]
         d = depth[src[:, 1].astype(int), src[:, 0].astype(int)]
         X0 = d[None, :] * (np.linalg.inv(Ks) @ np.vstack([und.T, np.ones(len(und))]))
@@ -375,7 +378,7 @@ def dataset_match_pairs(dataset: Path, seed: int, max_pairs: int = 0) -> Iterato
     """A dataset without ground truth: the rotation left, re-estimated from the stored images with the
     dataset's own matching and pose settings; flows in source pixels."""
     mcfg, pcfg, _ = dataset_settings(dataset)  # the stored images are undistorted already
-    for k, p in _dataset_refs(dataset, max_pairs):
+    for _, p in _dataset_refs(dataset, max_pairs):
         if "K_source" not in p:
             raise DatasetError(
                 f"{dataset}: pair {p['sequence']} {p['frame0']}-{p['frame1']} has no K_source "
@@ -388,7 +391,7 @@ def dataset_match_pairs(dataset: Path, seed: int, max_pairs: int = 0) -> Iterato
             p["sequence"],
             p["frame0"],
             p["frame1"],
-            seed + k,
+            pair_seed(p["sequence"], p["frame0"], p["frame1"], seed),
             mcfg,
             pcfg,
             p["K_source"],
@@ -409,18 +412,18 @@ def raw_match_pairs(
     mcfg, pcfg = MatchingConfig(), PoseConfig()
     k = 0
     for s in discover_sequences(root, intrinsics, distortion):
-        previous = None
+        previous, n = None, 0
         for name, image in _key_frames(s, every):
             if previous is not None:
                 if max_pairs and k >= max_pairs:
                     return
-                k += 1
+                k, n = k + 1, n + 1
                 if previous[1] is None or image is None:
                     yield SkippedPair(s.name, previous[0], name, "unreadable")
                 else:
-                    ps = _match_one(
-                        previous[1], image, s.K, s.name, previous[0], name, seed + k, mcfg, pcfg, None, s.distortion
-                    )
+                    # the RANSAC seed of the sequence's n-th pair, whatever sequences came before it
+                    args = (s.K, s.name, previous[0], name, seed + n, mcfg, pcfg, None, s.distortion)
+                    ps = _match_one(previous[1], image, *args)
                     yield ps or SkippedPair(s.name, previous[0], name, "unmatched")
             previous = (name, image)
 
