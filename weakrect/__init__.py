@@ -3,8 +3,12 @@
 The Python API (``weakrect.api``), imported on first use so that ``import weakrect`` loads neither
 torch nor h5py:
 
-- ``estimate_relative_pose(points0, points1, K, ...)``: the pipeline's pose stage on your matches.
-- ``open_dataset(path)``: a dataset written by ``weakrect preprocess``, pair by pair (no torch).
+- ``rectify_pair(image0, image1, K, distortion=None, config=None)``: one pair through the pipeline's
+  own stages (match, pose, filter, half-rotation warp, crop), a :class:`RectifiedPair`.
+- ``estimate_relative_pose(points0, points1, K, ...)``: the pipeline's pose stage on your matches, a
+  :class:`RelativePose`.
+- ``open_dataset(path)``: a dataset written by ``weakrect preprocess``, pair by pair (no torch), a
+  :class:`WeakrectDataset`.
 - ``PairDataset(paths, size=None, augment=False)``: its pairs as a torch Dataset, with their K.
 """
 

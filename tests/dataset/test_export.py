@@ -155,3 +155,30 @@ def test_export_command(dataset, tmp_path):
     assert "exported 12 pairs of 3 sequences" in result.output
     assert (tmp_path / "out" / "train.txt").is_file()
     assert "[default: sc-depth]" in CliRunner().invoke(export_command, ["--help"]).output
+
+
+def test_export_reports_progress_and_warns_when_one_sequence_leaves_val_empty(dataset, tmp_path):
+    src, expected = dataset
+    seen = []
+    export(src, tmp_path / "all", "sc-depth", progress=lambda done, total: seen.append((done, total)))
+    total = sum(len(v) for v in expected.values())
+    assert seen == [(n, total) for n in range(1, total + 1)]
+    # a dataset of one sequence: --val-fraction cannot hold a sequence out, and says so
+    one = tmp_path / "one"
+    records = expected["office seq"]
+    shards.write_shard(one / "shards" / "s.h5", records, {})
+    manifest_io.write_manifest(
+        one,
+        {
+            "format": shards.FORMAT,
+            "version": shards.VERSION,
+            "shards": [{"path": "shards/s.h5", "num_pairs": len(records)}],
+            "config": {},
+        },
+    )
+    result = CliRunner().invoke(export_command, [str(one), str(tmp_path / "out1"), "--val-fraction", "0.3"])
+    assert result.exit_code == 0, result.output
+    assert "(1 train, 0 val)" in result.output and "val.txt is empty" in result.output
+    assert (tmp_path / "out1" / "val.txt").read_text() == ""
+    result = CliRunner().invoke(export_command, [str(src), str(tmp_path / "out3"), "--val-fraction", "0.3"])
+    assert result.exit_code == 0 and "(2 train, 1 val)" in result.output and "val.txt is empty" not in result.output

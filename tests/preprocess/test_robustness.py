@@ -348,3 +348,7 @@ def test_a_manifests_config_fed_back_reuses_every_shard(small_synthetic, tmp_pat
     assert second["fingerprint"] == first["fingerprint"] and second["config"] == first["config"]
     assert {p.name: p.stat().st_mtime_ns for p in (out / "shards").glob("*.h5")} == stamps
     assert second["totals"] == first["totals"]
+    # the averaging's summary of a sequence whose shards are all reused is the first run's, not lost
+    graphs = [s["graph"] for s in first["sequences"]]
+    assert all(g and g["edges"] > 0 for g in graphs)
+    assert [s["graph"] for s in second["sequences"]] == graphs

@@ -45,8 +45,9 @@ def check_datasets(datasets: tuple[str, ...]) -> None:
 def inspect_command(dataset: str, sheet: str | None, num_pairs: int) -> None:
     """Print DATASET's summary and verify it: every shard opens, every pair is complete, counts match."""
     check_datasets((dataset,))
-    with ui.status(f"verifying {dataset}: reading every pair"):
-        report = verify(dataset)
+    with ui.ProgressDisplay(unit="pairs") as display:
+        task = display.add_task(f"verifying {dataset}", total=None)
+        report = verify(dataset, progress=lambda done, total: display.update(task, completed=done, total=total))
     print_summary(report["manifest"])
     if report["problems"]:
         for problem in report["problems"]:
@@ -80,7 +81,8 @@ def inspect_command(dataset: str, sheet: str | None, num_pairs: int) -> None:
     type=click.FloatRange(0.0, 1.0, max_open=True),
     default=0.0,
     show_default=True,
-    help="Share of sequences whose pair folders val.txt lists (at least one when > 0). The authors' train.py "
+    help="Share of sequences whose pair folders val.txt lists (at least one when > 0 and the dataset has two or "
+    "more sequences; a dataset of one sequence gets an empty val.txt, with a warning). The authors' train.py "
     "reads val.txt with its validation loaders, which need depth/ ground truth or sequence folders, not pair "
     "folders: leave it empty (0) and list your own validation folders there.",
 )
@@ -89,8 +91,16 @@ def export_command(dataset: str, directory: str, format_: str, val_fraction: flo
     """Write DATASET to DIRECTORY in another trainer's layout (sc-depth: SC-SfMLearner's pair folders)."""
     check_datasets((dataset,))
     t0 = time.monotonic()
-    with ui.status(f"exporting {dataset} to {directory} ({format_})"):
-        summary = export(dataset, directory, format_, val_fraction=val_fraction, jpeg_quality=jpeg_quality)
+    with ui.ProgressDisplay(unit="pairs") as display:
+        task = display.add_task(f"exporting to {directory} ({format_})", total=None)
+        summary = export(
+            dataset,
+            directory,
+            format_,
+            val_fraction=val_fraction,
+            jpeg_quality=jpeg_quality,
+            progress=lambda done, total: display.update(task, completed=done, total=total),
+        )
     elapsed = time.monotonic() - t0
     t = ui.table(["sequence", "folder", "pairs", "split"])
     t.columns[1].justify = t.columns[3].justify = "left"
@@ -105,6 +115,12 @@ def export_command(dataset: str, directory: str, format_: str, val_fraction: flo
         f"({split['train']} train, {split['val']} val) in {elapsed:.1f} s, {rate:.1f} pairs/s",
         style="bold green",
     )
+    if val_fraction > 0 and not split["val"]:
+        ui.echo(
+            f"warning: val.txt is empty: --val-fraction holds out whole sequences, and {dataset} has only one",
+            err=True,
+            style="yellow",
+        )
 
 
 @main.command("config")

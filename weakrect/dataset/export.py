@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -57,11 +58,16 @@ def folder_name(sequence: str, used: set[str]) -> str:
 
 
 def export_sc_depth(
-    dataset: str | os.PathLike, out_dir: str | os.PathLike, val_fraction: float = 0.0, jpeg_quality: int = 95
+    dataset: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    val_fraction: float = 0.0,
+    jpeg_quality: int = 95,
+    progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Write ``dataset`` to ``out_dir`` in the layout above and return the summary also written to
     ``export.json``. ``out_dir`` must not exist or be empty; the layout is built beside it and
-    renamed into place, so a failed export leaves nothing half-written under that name."""
+    renamed into place, so a failed export leaves nothing half-written under that name.
+    ``progress(done, total)`` is called after each pair written."""
     if not 0.0 <= val_fraction < 1.0:
         raise ConfigError("--val-fraction must be in [0, 1)")
     if not 0 <= jpeg_quality <= 100:
@@ -95,6 +101,8 @@ def export_sc_depth(
                 if not cv2.imwrite(f"{stem}_{k}.jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]):
                     raise InputError(f"cannot write {stem}_{k}.jpg")
             np.savetxt(f"{stem}_cam.txt", np.asarray(pair["K"], dtype=np.float64).reshape(3, 3), fmt="%.8f")
+            if progress is not None:
+                progress(sum(counts.values()), total)
         if not folders:
             raise InputError(f"{dataset} holds no pairs: its preprocess run kept none")
         val = validation_sequences(folders, val_fraction)

@@ -4,6 +4,7 @@ pairs (what `weakrect inspect` shows)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,8 +19,9 @@ from .manifest import load_manifest
 from .reader import iter_pair_refs
 
 
-def verify(dataset: str | Path) -> dict[str, Any]:
-    """Open every shard and read every pair completely; compare counts with the manifest.
+def verify(dataset: str | Path, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Open every shard and read every pair completely; compare counts with the manifest;
+    ``progress(pairs read, pairs the manifest lists)`` after each shard.
 
     Returns ``{"manifest": ..., "pairs": N, "checksummed_pairs": M, "problems": [str, ...]}``: the
     ``M`` pairs whose every byte was checked against HDF5's checksums (shards written before they were
@@ -47,6 +49,8 @@ def verify(dataset: str | Path) -> dict[str, Any]:
             problems.append(f"{entry['path']}: {len(groups)} pairs, manifest says {expected}")
         total += len(groups)
         checksummed += summed
+        if progress is not None:
+            progress(total, int(manifest.get("num_pairs", 0)))
     if total != int(manifest.get("num_pairs", total)) and not problems:
         problems.append(f"{total} pairs in the shards, manifest says {manifest['num_pairs']}")
     return {"manifest": manifest, "pairs": total, "checksummed_pairs": checksummed, "problems": problems}

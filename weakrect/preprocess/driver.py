@@ -17,6 +17,7 @@ The run, stage by stage:
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
 import time
@@ -32,7 +33,7 @@ from .. import hardware
 from .._version import __version__
 from ..config import fingerprint, to_dict
 from ..dataset import shards
-from ..dataset.manifest import write_manifest
+from ..dataset.manifest import MANIFEST, write_manifest
 from ..errors import InputError, WeakrectError
 from ..io import video
 from ..io.frames import image_size_from_header
@@ -325,6 +326,20 @@ def _task_stream(
                 yield _unit_task(out, w, unit, config, fp, matcher, "poses")
 
 
+def _keep_finished_graphs(out: Path, plans: list[SequencePlan], pending: set[str]) -> None:
+    """The averaging's summary (``graph`` in the manifest) of each sequence whose shards are all reused,
+    from the manifest the same configuration wrote before (OUTPUT held another one's is cleared
+    first): nothing of the sequence runs again, and its pose caches are gone."""
+    try:
+        previous = json.loads((out / MANIFEST).read_text())
+        graphs = {s["name"]: s.get("graph") for s in previous.get("sequences", [])}
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+        return  # no finished run before (or an unreadable manifest, rewritten at the end)
+    for plan in plans:
+        if plan.sequence.name not in pending and plan.graph is None:
+            plan.graph = graphs.get(plan.sequence.name)
+
+
 def _average(w: SequenceWork, config: PreprocessConfig, fp: str) -> dict[str, Any]:
     """Average a sequence's pair graph; returns each pending unit's pair rotations (None: unplaced)."""
     t0 = time.perf_counter()
@@ -410,6 +425,7 @@ def _run(out, plans, config, fp, intrinsics, distortion, overwrite, progress, pr
             _cache_video(plan, config.sampling.every, out, progress)
 
     reused, work, seq_units = _plan_work(out, plans, config, fp)
+    _keep_finished_graphs(out, plans, {w.plan.sequence.name for w in work})
     in_flight = Counter({w.plan.sequence.name: w.num_tasks for w in work})
     pending_pairs = sum(u.num_pairs for w in work for u in w.units)
     reused_pairs = sum(r["candidate_pairs"] for r in reused)

@@ -38,8 +38,10 @@ class PoseConfig:
         "the orientations; every other pair picks its pose or a rival by the graph, deg.",
     )
 
+    # pycolmap's again since OpenCV's USAC, the default for a day, put a frame of the 7scenes preset's
+    # graph 10 deg off (7 kept pairs 9.6-10.5 deg off, against pycolmap's worst 1.75; docs/preprocess.md)
     ransac: str = setting(
-        "opencv",
+        "colmap",
         "Five-point RANSAC: pycolmap's LO-RANSAC (colmap) or OpenCV's USAC with inner local optimisation "
         "(opencv), both within the trial bounds below and refined alike; docs/preprocess.md has both measured.",
         choices=("colmap", "opencv"),
