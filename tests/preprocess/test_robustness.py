@@ -352,3 +352,44 @@ def test_a_manifests_config_fed_back_reuses_every_shard(small_synthetic, tmp_pat
     graphs = [s["graph"] for s in first["sequences"]]
     assert all(g and g["edges"] > 0 for g in graphs)
     assert [s["graph"] for s in second["sequences"]] == graphs
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[1, 2, 3]", "not a weakrect-pairs manifest"),
+        ('{"format": "weakrect-pairs", "version": "one", "shards": []}', "'version' must be"),
+        ('{"format": "weakrect-pairs", "version": 0, "shards": []}', "'version' must be"),
+        ('{"format": "weakrect-pairs", "version": 1}', "'shards' must be a list"),
+        ('{"format": "weakrect-pairs", "version": 1, "shards": [{"num_pairs": 3}]}', "shard entry 0"),
+        ('{"format": "weakrect-pairs", "version": 1, "shards": [], "num_pairs": "x"}', "'num_pairs' must"),
+    ],
+)
+def test_a_manifest_that_is_json_but_not_a_manifest_is_one_clear_error(tmp_path, text, message):
+    (tmp_path / "manifest.json").write_text(text)
+    with pytest.raises(DatasetError, match=message):
+        manifest_io.load_manifest(tmp_path)
+    for command in (["inspect", str(tmp_path)], ["export", str(tmp_path), str(tmp_path / "x")]):
+        r = CliRunner().invoke(main, command)
+        assert r.exit_code == 1 and message.split("'")[0] in r.output and "Traceback" not in r.output, r.output
+
+
+def test_a_manifest_with_only_what_the_conventions_require_is_summarised(reference, tmp_path):
+    """CONVENTIONS.md asks for format, version, shards and config: another tool's manifest has no totals."""
+    out = tmp_path / "ds"
+    shutil.copytree(reference[0], out)
+    m = manifest_io.load_manifest(out)
+    manifest_io.write_manifest(out, {k: m[k] for k in ("format", "version", "shards", "config")})
+    r = CliRunner().invoke(main, ["inspect", str(out)])
+    assert r.exit_code == 0 and "no per-sequence summary" in r.output and "verified" in r.output, r.output
+
+
+def test_an_output_path_that_cannot_be_a_folder_is_one_line_and_exit_2(small_synthetic, tmp_path):
+    blocker = tmp_path / "afile"
+    blocker.write_text("x")
+    for args in (
+        ["preprocess", str(small_synthetic["dir"]), str(blocker / "sub"), *FAST_ARGS],
+        ["synth", str(blocker / "sub"), "--frames", "2"],
+    ):
+        r = CliRunner().invoke(main, args)
+        assert r.exit_code == 2 and "Not a directory" in r.output and "Traceback" not in r.output, (args, r.output)

@@ -5,6 +5,9 @@ import json
 import os
 import shutil
 import signal
+import subprocess
+import sys
+import time
 
 import cv2
 import numpy as np
@@ -14,7 +17,8 @@ from click.testing import CliRunner
 
 from weakrect.cli import main
 from weakrect.cli.train import eval_command, train_command
-from weakrect.errors import ConfigError, InputError, Terminated, WeakrectError
+from weakrect.errors import ConfigError, InputError, OutputBusyError, Terminated, WeakrectError
+from weakrect.io.lock import acquire_lock
 from weakrect.train.evaluate import METRICS, evaluate, find_frames, read_depth
 from weakrect.train.networks import PoseResNet, init_from_imagenet
 from weakrect.train.resnet import ResNet18Encoder, load_torchvision_state
@@ -194,6 +198,43 @@ def test_ctrl_c_and_sigterm_save_a_checkpoint_before_exiting(synth, tmp_path, si
     assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 2
     assert signal.getsignal(signum) is before
     assert train(_config(synth, run, steps=3, resume=True)).step == 3
+
+
+def test_sigterm_to_the_whole_process_group_saves_with_loader_workers(synth, tmp_path):
+    """Slurm, systemd, ``docker stop`` and a terminal's hang-up signal the whole process group: the
+    data loader's workers must leave the signal to the main process, which finishes the step and
+    saves (exit 143), instead of dying, which torch's SIGCHLD handler turns into a loader error and
+    exit 1 with no checkpoint."""
+    run = tmp_path / "run"
+    args = [str(synth["dataset"]), "--out", str(run), "--steps", "400", "--batch-size", "4", "--threads", "1"]
+    args += ["--width", str(W), "--height", str(H), "--pretrained", "none", "--num-workers", "2"]
+    args += ["--set", "runtime.log_every=1"]
+    cmd = [sys.executable, "-c", "from weakrect.cli import main; main()", "train", *args]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (run / "metrics.jsonl").is_file() and len(_metrics(run)) >= 3:
+                break
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGTERM)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 143, out[-2000:]
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] >= 3
+
+
+def test_a_second_run_into_a_busy_out_is_refused(synth, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    held = acquire_lock(run)  # as a run training there holds it
+    with pytest.raises(OutputBusyError, match="--out"):
+        train(_config(synth, run, steps=2))
+    assert not (run / "config.json").exists()
+    held.release()
+    assert train(_config(synth, run, steps=2)).step == 2
 
 
 def test_a_run_stopped_before_its_first_checkpoint_starts_again(synth, tmp_path):

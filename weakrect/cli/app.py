@@ -4,6 +4,7 @@ SIGTERM, which stops as Ctrl-C does)."""
 
 from __future__ import annotations
 
+import errno
 import logging
 import signal
 import sys
@@ -26,6 +27,11 @@ class WeakrectGroup(click.Group):
         except WeakrectError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(exc.exit_code)
+        except OSError as exc:  # the file system refused: a path that cannot be written, a full disk
+            bad_path = exc.errno in _BAD_PATH_ERRNOS
+            hint = None if bad_path else ctx.meta.get("failure_hint")  # a full disk: what was done is kept
+            click.echo(f"error: {_os_error_text(exc)}" + (f" {hint}" if hint else ""), err=True)
+            sys.exit(2 if bad_path else 1)
         except KeyboardInterrupt as exc:
             hint = ctx.meta.get("interrupt_hint")
             what = "terminated (SIGTERM)." if isinstance(exc, Terminated) else "interrupted."
@@ -35,6 +41,29 @@ class WeakrectGroup(click.Group):
             if threading.current_thread() is threading.main_thread():
                 # the work is over: a SIGTERM during the interpreter's shutdown just ends it
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+# a path the user gave that cannot be used as given (exit 2); any other OSError (a full disk, an I/O
+# error) is a failure during work (exit 1)
+_BAD_PATH_ERRNOS = {
+    errno.EACCES,
+    errno.EPERM,
+    errno.EROFS,
+    errno.ENOTDIR,
+    errno.EISDIR,
+    errno.EEXIST,
+    errno.ENOENT,
+    errno.ENAMETOOLONG,
+    errno.ELOOP,
+}
+
+
+def _os_error_text(exc: OSError) -> str:
+    """``strerror: path`` (and the second path of a rename), or the message itself (h5py's)."""
+    if exc.strerror and exc.filename is not None:
+        other = f" -> {exc.filename2}" if exc.filename2 is not None else ""
+        return f"{exc.strerror}: {exc.filename}{other}"
+    return str(exc)
 
 
 def _terminate(signum: int, frame: Any) -> None:

@@ -89,6 +89,7 @@ def preprocess_command(
     K = parse_intrinsics_option(intrinsics) if intrinsics else None
     dist = parse_distortion_option(distortion) if distortion else None
     ctx.meta["interrupt_hint"] = "Finished units are kept; run the same command again to resume."
+    ctx.meta["failure_hint"] = ctx.meta["interrupt_hint"]
     t0 = time.monotonic()
     with ui.ProgressDisplay(enabled=not quiet) as display:
         bar = PreprocessProgress(display)
@@ -255,7 +256,12 @@ def print_summary(
     """The end-of-run table: per sequence, what was kept, what was dropped and why (a column for each
     reason that dropped any pair); then the time and rate of the run, skipped sequences, corrupt
     frames and hints."""
-    t = manifest["totals"]
+    t = manifest.get("totals")
+    if not isinstance(t, dict) or not isinstance(manifest.get("sequences"), list):
+        # a manifest with only what CONVENTIONS.md requires (another tool's): no per-sequence counts
+        pairs = sum(entry["num_pairs"] for entry in manifest["shards"])
+        ui.echo(f"{pairs} pairs in {len(manifest['shards'])} shard(s); the manifest holds no per-sequence summary")
+        return
     reasons = _shown_reasons(t)
     table = ui.table(
         ["sequence", "frames", "keys", "pairs", "kept", "dropped"] + [REASON_TEXT.get(r, (r, r))[0] for r in reasons]

@@ -28,8 +28,33 @@ def load_manifest(dataset: str | os.PathLike) -> dict[str, Any]:
         manifest = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise DatasetError(f"{path} is unreadable: {exc}") from exc
-    if manifest.get("format") != FORMAT:
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise DatasetError(f"{path} is not a weakrect-pairs manifest")
-    if int(manifest.get("version", -1)) > VERSION:
-        raise DatasetError(f"{path} has format version {manifest['version']}; this weakrect reads up to {VERSION}")
+    version = manifest.get("version")
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise DatasetError(f"{path}: 'version' must be a format version (an integer from 1), not {version!r}")
+    if version > VERSION:
+        raise DatasetError(f"{path} has format version {version}; this weakrect reads up to {VERSION}")
+    _check_shards(path, manifest.get("shards"))
+    n = manifest.get("num_pairs", 0)
+    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        raise DatasetError(f"{path}: 'num_pairs' must be a count of pairs, not {n!r}")
     return manifest
+
+
+def _check_shards(path: Path, entries: Any) -> None:
+    """DatasetError unless ``shards`` is CONVENTIONS.md's list of ``{"path": str, "num_pairs": int}``."""
+    if not isinstance(entries, list):
+        raise DatasetError(f"{path}: 'shards' must be a list of shard entries, not {type(entries).__name__}")
+    for k, entry in enumerate(entries):
+        n = entry.get("num_pairs") if isinstance(entry, dict) else None
+        if (
+            not isinstance(entry, dict)
+            or not isinstance(entry.get("path"), str)
+            or not isinstance(n, int)
+            or isinstance(n, bool)
+            or n < 0
+        ):
+            raise DatasetError(
+                f"{path}: shard entry {k} must hold a 'path' (a string) and 'num_pairs' (a count), not {entry!r}"
+            )

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-from ..errors import ConfigError
+from ..errors import ConfigError, WeakrectError
 from .worker import run_task
 
 
@@ -36,4 +37,11 @@ def run_tasks(
         return
     with joblib.parallel_config(backend="loky", inner_max_num_threads=1):
         parallel = joblib.Parallel(n_jobs=jobs, return_as="generator_unordered", pre_dispatch="2*n_jobs")
-        yield from parallel(joblib.delayed(run_task)(t) for t in tasks)
+        try:
+            yield from parallel(joblib.delayed(run_task)(t) for t in tasks)
+        except BrokenProcessPool as exc:  # loky's TerminatedWorkerError: a worker killed from outside
+            raise WeakrectError(
+                f"a worker process died ({type(exc).__name__}): killed from outside, often by the system for "
+                f"want of memory; with fewer --jobs each worker has more. Finished units are kept; run the same "
+                f"command again to resume"
+            ) from exc

@@ -298,10 +298,14 @@ class PairDataset(Dataset):
 
 
 def _worker_init(_: int) -> None:
-    # Ctrl-C is the main process's to handle (it saves a checkpoint); a worker killed by it would
-    # make the loader fail before the checkpoint is written. (No cv2.setNumThreads here: in a forked
-    # child of a process that used OpenCV's thread pool it never returns.)
+    # Ctrl-C and SIGTERM are the main process's to handle (it finishes the step and saves a
+    # checkpoint); a worker killed by one, as when a terminal, Slurm, systemd or `docker stop`
+    # signals the whole process group, would make the loader fail before the checkpoint is written.
+    # The workers still end with the main process (the loader's shutdown, or its watchdog). (No
+    # cv2.setNumThreads here: in a forked child of a process that used OpenCV's thread pool it never
+    # returns.)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 class _Stream(Dataset):

@@ -44,6 +44,7 @@ from ..dataset.reader import list_pairs
 from ..dataset.split import split_pairs
 from ..errors import ConfigError, InputError, Terminated, WeakrectError
 from ..io import atomic
+from ..io.lock import acquire_lock
 from . import losses
 from .config import DEFAULT_EPOCHS, DataConfig, ModelConfig, TrainConfig, build_config, sectioned
 from .data import IMAGE_MEAN, IMAGE_STD, Augmentation, PairDataset, make_loader
@@ -396,6 +397,12 @@ def train(
     ``cfg.runtime.threads`` holds only while training (torch's thread count is restored afterwards).
     """
     cfg.validate()
+    run = Path(cfg.out)
+    if run.exists() and not run.is_dir():
+        raise InputError(f"--out {run} exists and is not a folder")
+    run.mkdir(parents=True, exist_ok=True)
+    # one run at a time in a folder: a second would take the first's records for a dead run's
+    lock = acquire_lock(run, "--out")
     previous_threads = torch.get_num_threads()
     if cfg.runtime.threads:
         torch.set_num_threads(cfg.runtime.threads)
@@ -403,6 +410,7 @@ def train(
         return _train(cfg, on_step, progress or _no_progress)
     finally:
         torch.set_num_threads(previous_threads)
+        lock.release()
 
 
 def _no_progress(event: str, **info: Any) -> None:
