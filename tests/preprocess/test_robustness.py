@@ -393,3 +393,20 @@ def test_an_output_path_that_cannot_be_a_folder_is_one_line_and_exit_2(small_syn
     ):
         r = CliRunner().invoke(main, args)
         assert r.exit_code == 2 and "Not a directory" in r.output and "Traceback" not in r.output, (args, r.output)
+
+
+def test_a_rerun_redoes_a_shard_whose_bytes_are_damaged(small_synthetic, reference, tmp_path, caplog):
+    """A rerun reuses a finished shard only when every pair of it reads back, checksums included: a
+    flipped byte in an image used to pass (only the shard's root attribute was read), and the rerun
+    reported a dataset that inspect then rejected."""
+    out = tmp_path / "ds"
+    shutil.copytree(reference[0], out)
+    victim = next(p for p in sorted((out / "shards").glob("*.h5")) if shards.read_unit_attrs(p)["kept_pairs"] > 0)
+    with h5py.File(victim, "r") as f:
+        chunk = f[shards.pair_groups(f)[0]]["image1"].id.get_chunk_info(0)
+    _flip_byte(victim, chunk.byte_offset + chunk.size // 2)
+    with caplog.at_level("WARNING", logger="weakrect"):
+        preprocess(small_synthetic["dir"], out, PreprocessConfig.from_dict(FAST))
+    assert f"redoing {victim.name}" in caplog.text
+    assert pairs_of(out) == reference[1]
+    assert CliRunner().invoke(main, ["inspect", str(out)]).exit_code == 0

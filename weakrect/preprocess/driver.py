@@ -226,12 +226,14 @@ def _noop_progress(event: str, **info: Any) -> None:
 
 
 def _reusable(path: Path, fp: str) -> dict[str, Any] | None:
-    """A finished shard's unit statistics when it was made by the run ``fp``; anything else is deleted."""
+    """A finished shard's unit statistics when it was made by the run ``fp`` and every pair of it
+    reads back (checksums included); anything else is deleted, to be made again."""
     if not path.is_file():
         return None
     try:
-        attrs = shards.read_unit_attrs(path)
-    except Exception:  # an unreadable shard is redone, never trusted
+        attrs = shards.read_unit_attrs(path, verify=True)
+    except Exception as exc:  # an unreadable or damaged shard is redone, never trusted
+        log.warning("redoing %s: %s", path.name, exc)
         attrs = None
     if attrs and attrs.get("fingerprint") == fp:
         return attrs
