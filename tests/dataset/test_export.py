@@ -182,3 +182,24 @@ def test_export_reports_progress_and_warns_when_one_sequence_leaves_val_empty(da
     assert (tmp_path / "out1" / "val.txt").read_text() == ""
     result = CliRunner().invoke(export_command, [str(src), str(tmp_path / "out3"), "--val-fraction", "0.3"])
     assert result.exit_code == 0 and "(2 train, 1 val)" in result.output and "val.txt is empty" not in result.output
+
+
+def test_export_never_touches_a_folder_of_the_users_beside_directory(dataset, tmp_path, monkeypatch):
+    """The layout is built under a fresh hidden name: a user's ``DIRECTORY.partial`` (or another
+    export's) is left alone, and a failed export leaves no temporary folder behind."""
+    src, _ = dataset
+    mine = tmp_path / "out.partial"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    export(src, tmp_path / "out")
+    assert (mine / "notes.txt").read_text() == "mine"
+    assert (tmp_path / "out" / "train.txt").is_file()
+    assert oct((tmp_path / "out").stat().st_mode & 0o777) != oct(0o700)
+
+    def fail(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("weakrect.dataset.export.np.savetxt", fail)
+    with pytest.raises(OSError):
+        export(src, tmp_path / "out2")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "out.partial"]

@@ -168,3 +168,34 @@ def test_the_same_frames_give_the_same_pairs_after_the_fixes(small_synthetic, tm
     b = preprocess(small_synthetic["dir"], tmp_path / "b", PreprocessConfig.from_dict(FAST))
     assert a["num_pairs"] == b["num_pairs"] > 0
     assert [p[:2] for p in pairs_of(tmp_path / "a")] == [p[:2] for p in pairs_of(tmp_path / "b")]
+
+
+def test_a_folder_that_cannot_be_listed_stops_the_run_naming_it(small_synthetic, tmp_path, monkeypatch):
+    """(Root reads any folder, so the refusal is simulated where os.walk lists folders.)"""
+    root = tmp_path / "root"
+    _frames_only(small_synthetic["dir"], root / "s1")
+    _frames_only(small_synthetic["dir"], root / "s2")
+    real = os.scandir
+
+    def scandir(path="."):
+        if str(path).endswith("s2"):
+            raise PermissionError(13, "Permission denied", str(path))
+        return real(path)
+
+    monkeypatch.setattr(os, "scandir", scandir)
+    with pytest.raises(InputError, match=r"cannot list .*s2: Permission denied"):
+        sequences.discover_sequences(root)
+
+
+def test_an_overwrite_stopped_half_way_is_cleared_by_the_next_run(small_synthetic, tmp_path):
+    """The run file goes last; a folder of weakrect's own leftovers (shards, no run file, no manifest)
+    is taken again, not refused as a foreign folder."""
+    out = tmp_path / "ds"
+    preprocess(small_synthetic["dir"], out, PreprocessConfig.from_dict(FAST))
+    expected = pairs_of(out)
+    (out / "manifest.json").unlink()
+    (out / ".weakrect-run.json").unlink()
+    for shard in sorted((out / "shards").glob("*.h5"))[:2]:
+        shard.unlink()
+    preprocess(small_synthetic["dir"], out, PreprocessConfig.from_dict(FAST))
+    assert pairs_of(out) == expected

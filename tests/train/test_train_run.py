@@ -156,6 +156,10 @@ def test_resume_continues_the_same_run(synth, trained, tmp_path):
         assert a["loss"] == pytest.approx(b["loss"], rel=1e-3), a["step"]
     with pytest.raises(ConfigError):
         train(_config(synth, tmp_path / "nothing", steps=2, resume=True))
+    record = (split / "config.json").read_text()
+    with pytest.raises(ConfigError, match="past the 4 steps"):  # fewer steps than done: nothing changes
+        train(_config(synth, split, steps=4, resume=True))
+    assert (split / "config.json").read_text() == record
 
 
 def test_resume_survives_a_rerun_of_preprocess_but_not_other_pairs(synth, tmp_path):

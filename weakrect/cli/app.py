@@ -34,6 +34,7 @@ class WeakrectGroup(click.Group):
             sys.exit(2 if bad_path else 1)
         except KeyboardInterrupt as exc:
             hint = ctx.meta.get("interrupt_hint")
+            hint = hint() if callable(hint) else hint  # some hints depend on what the work left behind
             what = "terminated (SIGTERM)." if isinstance(exc, Terminated) else "interrupted."
             click.echo(f"\n{what}" + (f" {hint}" if hint else ""), err=True)
             sys.exit(143 if isinstance(exc, Terminated) else 130)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 from typing import Any
 
 import click
@@ -95,7 +96,12 @@ def train_command(
     check_datasets(datasets)
     from ..train.trainer import train
 
-    ctx.meta["interrupt_hint"] = f"The checkpoint is in {out}/checkpoints/last.pt; --resume continues the run."
+    last = Path(out) / "checkpoints" / "last.pt"
+    ctx.meta["interrupt_hint"] = lambda: (
+        f"The checkpoint is in {last}; --resume continues the run."
+        if last.is_file()
+        else "No checkpoint was written yet: the same command starts the run again."
+    )
     bar = TrainProgress(cfg.runtime.progress)
     try:
         result = train(cfg, progress=bar)

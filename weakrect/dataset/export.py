@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -78,10 +79,12 @@ def export_sc_depth(
     manifest = load_manifest(dataset)
     total = sum(int(shard.get("num_pairs", 0)) for shard in manifest["shards"])
 
-    tmp = out_dir.with_name(out_dir.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    # a fresh name of its own beside DIRECTORY (never a folder of the user's, nor another export's)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".partial", dir=out_dir.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would become DIRECTORY's own
     try:
         counts: dict[str, int] = {}
         width = max(6, len(str(total - 1)))  # one width, so that sorted names keep pairs together

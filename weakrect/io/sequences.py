@@ -61,7 +61,11 @@ def _walk(root: Path) -> Iterator[tuple[str, list[str], list[str]]]:
     already walked (``seq/up -> ..``) is skipped, not followed until the path is too long. The caller
     may prune ``dirnames`` as with ``os.walk``."""
     seen = {os.path.realpath(root)}
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+
+    def refuse(exc: OSError) -> None:  # a folder that cannot be listed is never skipped without a word
+        raise InputError(f"cannot list {exc.filename}: {exc.strerror or exc}") from exc
+
+    for dirpath, dirnames, filenames in os.walk(root, onerror=refuse, followlinks=True):
         yield dirpath, dirnames, filenames
         kept = []
         for d in dirnames:

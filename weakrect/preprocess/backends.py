@@ -30,8 +30,12 @@ def run_tasks(
             from dask.distributed import Client
         except ImportError as exc:
             raise ConfigError("--backend dask needs the optional extra: pip install 'weakrect[dask]'") from exc
+        try:
+            client = Client(scheduler)
+        except (OSError, ValueError, TypeError) as exc:  # a malformed address, a scheduler that is not there
+            raise ConfigError(f"--backend dask: cannot connect to the scheduler {scheduler!r}: {exc}") from exc
         # joblib's dask backend finds the client that is open
-        with Client(scheduler), joblib.parallel_config(backend="dask"):
+        with client, joblib.parallel_config(backend="dask"):
             parallel = joblib.Parallel(n_jobs=-1, return_as="generator_unordered")
             yield from parallel(joblib.delayed(run_task)(t) for t in tasks)
         return

@@ -44,14 +44,11 @@ def prepare_output(
     run_file = out / RUN_FILE
     if out.exists() and not out.is_dir():
         raise InputError(f"output {out} exists and is not a folder")
-    ours = [out / RUN_FILE, out / MANIFEST, out / shards.SHARD_DIR, out / WORK_DIR]
+    ours = {out / RUN_FILE, out / MANIFEST, out / shards.SHARD_DIR, out / WORK_DIR, out / STATE_DIR}
     entries = list(out.iterdir()) if out.is_dir() else []
-    if (
-        entries
-        and not run_file.is_file()
-        and not (out / MANIFEST).is_file()
-        and entries != [out / STATE_DIR]  # only a lock: a run stopped before it claimed the folder
-    ):
+    # a folder holding only weakrect's own entries is ours (a run stopped before it claimed the
+    # folder leaves only the lock; an older --overwrite stopped half-way, its shards without a run file)
+    if entries and not run_file.is_file() and not (out / MANIFEST).is_file() and not set(entries) <= ours:
         raise InputError(
             f"output {out} is a non-empty folder that is not a weakrect dataset; choose an empty or new folder"
         )
@@ -68,7 +65,9 @@ def prepare_output(
                 f"weakrect version){what}; pass --overwrite to replace it, or choose another OUTPUT"
             )
         if previous != fp:
-            for path in [*ours, out / STATE_DIR / "videos"]:
+            # the manifest first (no dataset may look complete), the run file last: an --overwrite
+            # killed half-way leaves a folder that is still recognised as weakrect's, and cleared again
+            for path in [out / MANIFEST, out / shards.SHARD_DIR, out / WORK_DIR, out / STATE_DIR / "videos", run_file]:
                 if path.is_dir():
                     shutil.rmtree(path)
                 elif path.exists():

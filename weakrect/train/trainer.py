@@ -461,6 +461,11 @@ def _train(
     model = SCDepth.from_config(cfg.model)
     start = 0
     if ckpt is not None:
+        if int(ckpt["step"]) > total:
+            raise ConfigError(
+                f"{run} is at step {ckpt['step']}, past the {total} steps asked for; --resume continues a run "
+                f"to more steps (nothing was changed)"
+            )
         model.load_state_dict(ckpt["model"])
         start = int(ckpt["step"])
         initialised = ckpt.get("initialised_from", "resumed")
@@ -540,7 +545,8 @@ def _train(
                 values = {k: float(v.detach()) for k, v in terms.items()}
                 loss = values["loss"]
                 if not math.isfinite(loss):
-                    raise WeakrectError(f"the loss is {loss} at step {step + 1}; the last checkpoint is {last}")
+                    kept = f"the last checkpoint is {last}" if last.is_file() else "no checkpoint was written yet"
+                    raise WeakrectError(f"the loss is {loss} at step {step + 1}; {kept}")
                 optimizer.zero_grad(set_to_none=True)
                 terms["loss"].backward()
                 optimizer.step()
