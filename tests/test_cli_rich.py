@@ -237,3 +237,29 @@ def test_jobs_default_to_every_core():
     assert result.exit_code == 0 and "jobs = -1" in result.output
     result = CliRunner().invoke(main, ["preprocess", "in", "out", "--jobs", "0"])
     assert result.exit_code == 2 and "--jobs (execution.jobs) must be >= 1, or -1 for one per core" in result.output
+
+
+def test_an_interrupt_hint_is_worded_from_what_the_work_left(tmp_path):
+    """train's hint names the checkpoint only when one was written (it used to name one regardless)."""
+    import click
+    from click.testing import CliRunner
+
+    from weakrect.cli.app import WeakrectGroup
+
+    last = tmp_path / "last.pt"
+
+    @click.group(cls=WeakrectGroup)
+    def group():
+        pass
+
+    @group.command()
+    @click.pass_context
+    def work(ctx):
+        ctx.meta["interrupt_hint"] = lambda: f"kept {last}" if last.is_file() else "nothing kept yet"
+        raise KeyboardInterrupt
+
+    r = CliRunner().invoke(group, ["work"])
+    assert r.exit_code == 130 and "nothing kept yet" in r.output
+    last.write_text("x")
+    r = CliRunner().invoke(group, ["work"])
+    assert r.exit_code == 130 and f"kept {last}" in r.output

@@ -1,7 +1,7 @@
 """The Dask backend: the same units on a LocalCluster of two worker processes give a local run's result."""
 
 import pytest
-from conftest import FAST, pairs_of
+from conftest import FAST, FAST_ARGS, pairs_of
 
 from weakrect.preprocess import PreprocessConfig, preprocess
 
@@ -23,3 +23,17 @@ def test_dask_backend_equals_local_run(small_synthetic, tmp_path):
     assert manifest["num_pairs"] == local["num_pairs"] > 0
     assert manifest["shards"] == local["shards"]
     assert pairs_of(tmp_path / "dask") == pairs_of(tmp_path / "local")
+
+
+def test_a_scheduler_address_that_cannot_be_used_is_one_clear_error(small_synthetic, tmp_path):
+    from click.testing import CliRunner
+
+    from weakrect.cli import main
+
+    r = CliRunner().invoke(
+        main,
+        ["preprocess", str(small_synthetic["dir"]), str(tmp_path / "ds"), "--backend", "dask"]
+        + ["--scheduler", "garbage", *FAST_ARGS],
+    )
+    assert r.exit_code == 2 and "cannot connect to the scheduler 'garbage'" in r.output, r.output
+    assert "Traceback" not in r.output
