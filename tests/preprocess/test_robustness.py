@@ -410,3 +410,32 @@ def test_a_rerun_redoes_a_shard_whose_bytes_are_damaged(small_synthetic, referen
     assert f"redoing {victim.name}" in caplog.text
     assert pairs_of(out) == reference[1]
     assert CliRunner().invoke(main, ["inspect", str(out)]).exit_code == 0
+
+
+def test_synth_writes_a_whole_sequence_into_a_new_folder_only(tmp_path, monkeypatch):
+    """synth used to write into any folder, replacing some frames and the camera of a sequence there,
+    and an interrupted one left what read as a complete, shorter sequence."""
+    out = tmp_path / "seq"
+    r = CliRunner().invoke(main, ["synth", str(out), "--frames", "2", "--width", "32", "--height", "24"])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in out.glob("*.color.png")) == ["frame-000000.color.png", "frame-000001.color.png"]
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    r = CliRunner().invoke(main, ["synth", str(out), "--frames", "1", "--width", "16", "--height", "16"])
+    assert r.exit_code == 2 and "not an empty folder" in r.output
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+    from weakrect import synthetic
+
+    real = synthetic.render_frame
+
+    def interrupted(*args, **kwargs):
+        if interrupted.calls == 1:
+            raise KeyboardInterrupt
+        interrupted.calls += 1
+        return real(*args, **kwargs)
+
+    interrupted.calls = 0
+    monkeypatch.setattr("weakrect.synthetic.renderer.render_frame", interrupted)
+    r = CliRunner().invoke(main, ["synth", str(tmp_path / "cut"), "--frames", "3", "--width", "32", "--height", "24"])
+    assert r.exit_code == 130
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["seq"]  # nothing of the interrupted one

@@ -283,6 +283,12 @@ def test_the_command_passes_set_to_every_arm_and_refuses_unknown_settings(tmp_pa
     assert seen["extra"] == {"loss": {"num_scales": 4}}, result.output
     bad = runner.invoke(main, ["experiment", str(tmp_path / "out"), "--set", "loss.nope=1"])
     assert bad.exit_code == 2 and "[loss] has no setting 'nope'" in bad.output
+    monkeypatch.undo()
+    # a value of the wrong type or out of range is refused before anything is rendered or preprocessed
+    for value, message in (("data.batch_size=abc", "batch_size"), ("optim.lr=-1", "lr")):
+        bad = runner.invoke(main, ["experiment", str(tmp_path / "out2"), "--set", value])
+        assert bad.exit_code == 2 and message in bad.output and "Traceback" not in bad.output, bad.output
+        assert not (tmp_path / "out2" / "data").exists()
 
 
 def _true_geometry_errors(dataset: Path, frames: Path, size: tuple[int, int]) -> dict[str, np.ndarray]:

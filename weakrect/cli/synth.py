@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import click
 
+from ..errors import InputError
+from ..io import atomic
 from . import ui
 from .app import main
 
@@ -24,18 +27,22 @@ def synth_command(
     out_dir: str, frames: int, width: int, height: int, seed: int, supersample: int, grayscale: bool
 ) -> None:
     """Render a textured room along a handheld trajectory into OUT_DIR (7-Scenes layout: colour, depth
-    in mm, camera-to-world poses, camera-intrinsics.txt)."""
+    in mm, camera-to-world poses, camera-intrinsics.txt). OUT_DIR must be new or empty; the sequence
+    appears there only when every frame is written."""
     from .. import synthetic
 
+    out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(f"{out} exists and is not an empty folder; synth writes a whole sequence into a new one")
     t0 = time.monotonic()
-    with ui.ProgressDisplay() as display:
+    with ui.ProgressDisplay() as display, atomic.atomic_folder(out) as tmp:
         task = display.add_task("rendering", total=frames)
 
         def progress(i: int, n: int) -> None:
             display.update(task, completed=i + 1, total=n)
 
         synthetic.render_sequence(
-            out_dir, frames, width, height, seed, grayscale=grayscale, supersample=supersample, progress=progress
+            tmp, frames, width, height, seed, grayscale=grayscale, supersample=supersample, progress=progress
         )
     elapsed = time.monotonic() - t0
     ui.echo(f"wrote {frames} frames to {out_dir} in {elapsed:.1f} s ({frames / max(elapsed, 1e-9):.1f} frames/s)")

@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -38,6 +36,7 @@ import numpy as np
 from .._version import __version__
 from ..config import fingerprint
 from ..errors import ConfigError, InputError
+from ..io import atomic
 from ..io.frames import safe_stem
 from . import shards
 from .manifest import load_manifest
@@ -79,13 +78,9 @@ def export_sc_depth(
     manifest = load_manifest(dataset)
     total = sum(int(shard.get("num_pairs", 0)) for shard in manifest["shards"])
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    # a fresh name of its own beside DIRECTORY (never a folder of the user's, nor another export's)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".partial", dir=out_dir.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would become DIRECTORY's own
-    try:
+    # built under a fresh hidden name beside DIRECTORY (never a folder of the user's, nor another
+    # export's) and renamed into place when complete
+    with atomic.atomic_folder(out_dir) as tmp:
         counts: dict[str, int] = {}
         width = max(6, len(str(total - 1)))  # one width, so that sorted names keep pairs together
         folders: dict[str, str] = {}
@@ -127,12 +122,6 @@ def export_sc_depth(
             "weakrect_version": __version__,
         }
         (tmp / "export.json").write_text(json.dumps(summary, indent=2) + "\n")
-        if out_dir.exists():
-            out_dir.rmdir()
-        os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return summary
 
 

@@ -6,6 +6,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -64,3 +66,25 @@ def fsync_dir(path: str | os.PathLike) -> None:
     """Flush a folder's entries (a rename) to disk, where the filesystem allows it."""
     with contextlib.suppress(OSError):  # some filesystems refuse fsync on directories
         fsync(path)
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | os.PathLike) -> Iterator[Path]:
+    """Build a folder under a fresh hidden name beside ``path`` (``.NAME.XXXX.partial``, never a
+    folder of the user's) and rename it to ``path`` when the block ends without an exception; else
+    remove it. ``path`` must not exist or be an empty folder (the caller checks); the folder gets the
+    permissions of one made by ``mkdir`` (not ``mkdtemp``'s 0700)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)
+        yield tmp
+        if path.exists():
+            path.rmdir()
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

@@ -58,7 +58,7 @@ from ..io import atomic
 from ..preprocess import PreprocessConfig, preprocess
 from ..preprocess.filters import FilterConfig
 from ..preprocess.rectify import aspect_distortion, width_at_aspect
-from .config import ARN_RECIPE, PAIR_RECIPE, resolve_train_config
+from .config import ARN_RECIPE, PAIR_RECIPE, TrainConfig, resolve_train_config
 from .evaluate import METRICS, evaluate, find_frames, motion_agreement
 from .protocols import PROTOCOLS
 from .trainer import CHECKPOINT_DIR, MODEL, load_checkpoint, train
@@ -507,6 +507,31 @@ def _scores_of(scores: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def arm_config(
+    s: ExperimentSettings, arm: str, seed: int, dataset: Path, run: Path, resume: bool, progress: bool
+) -> TrainConfig:
+    """The training settings of one arm and seed: its recipe, the experiment's budget and sizes, then
+    ``--set`` (``s.extra``); validated (ConfigError)."""
+    overrides = {
+        "data": {"batch_size": s.batch_size, "width": s.width, "height": s.height},
+        "model": {"pretrained": s.pretrained},
+        "optim": {"steps": s.steps, "seed": seed},
+        "runtime": {
+            "checkpoint_every": s.eval_every,
+            "log_every": 10,
+            "threads": s.threads,
+            "num_workers": s.num_workers,
+            "precision": s.precision,
+            "progress": progress,
+        },
+    }
+    cfg = resolve_train_config(
+        ARMS[arm][1], {"datasets": [str(dataset)], "out": str(run), "resume": resume}, overrides, s.extra
+    )
+    cfg.validate()
+    return cfg
+
+
 def run_one(
     out: Path,
     arm: str,
@@ -527,22 +552,7 @@ def run_one(
     resume = (run / "checkpoints" / "last.pt").is_file()
     if not resume and run.exists():  # interrupted before its first checkpoint: start it again
         shutil.rmtree(run)
-    overrides = {
-        "data": {"batch_size": s.batch_size, "width": s.width, "height": s.height},
-        "model": {"pretrained": s.pretrained},
-        "optim": {"steps": s.steps, "seed": seed},
-        "runtime": {
-            "checkpoint_every": s.eval_every,
-            "log_every": 10,
-            "threads": s.threads,
-            "num_workers": s.num_workers,
-            "precision": s.precision,
-            "progress": progress is not None,
-        },
-    }
-    cfg = resolve_train_config(
-        recipe, {"datasets": [str(data[dataset])], "out": str(run), "resume": resume}, overrides, s.extra
-    )
+    cfg = arm_config(s, arm, seed, data[dataset], run, resume, progress is not None)
     curve, scored_on = _read_curve(run)
     scored: dict[int, dict[str, Any]] = {}  # step -> scores of the weights saved at that step
     if curve and heldout_changes(scored_on, heldout, out):
@@ -798,6 +808,9 @@ def run_comparison(
     width, height = training_size(frame_sizes(frames, s, intrinsics), s)
     s = replace(s, width=width, height=height)  # recorded so: a rerun compares the size it trained at
     out = Path(out)
+    for arm in s.arms:  # every arm's training settings (--set among them) checked before any work
+        for seed in s.seeds:
+            arm_config(s, arm, seed, out / "data" / ARMS[arm][0], _run_dir(out, arm, seed), False, False)
     previous = json.loads((out / "results.json").read_text()) if (out / "results.json").is_file() else {}
 
     # runs made with the same settings are kept, whatever arms and seeds that experiment had, and
