@@ -263,3 +263,16 @@ def test_an_interrupt_hint_is_worded_from_what_the_work_left(tmp_path):
     last.write_text("x")
     r = CliRunner().invoke(group, ["work"])
     assert r.exit_code == 130 and f"kept {last}" in r.output
+
+
+def test_a_resumed_runs_pairs_line_counts_the_reused_pairs_kept(monkeypatch):
+    """The line showed ``pairs 9/9 kept 1`` for a run that ends with 5 kept: the reused units' kept
+    pairs were left out."""
+    err = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", err)
+    display = ui.ProgressDisplay(enabled=True, interval=0.0)
+    bar = PreprocessProgress(display)
+    with display:
+        bar("plan", units=3, reused_units=2, pairs=9, reused_pairs=6, reused_kept=4, sequences=1, feature_frames=0)
+        bar("unit", candidate_pairs=3, kept_pairs=1)
+    assert bar.kept == 5 and "pairs  9/9 (100%)  kept 5, units 3/3" in err.getvalue(), err.getvalue()

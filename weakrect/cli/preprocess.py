@@ -147,6 +147,7 @@ class PreprocessProgress:
         self._video: int | None = None
         self._features: int | None = None
         self._pairs: int | None = None
+        self._pairs_total = 0
         self._poses: int | None = None
         self.display_total_pairs: int | None = None
         self._handlers: dict[str, Callable[[dict[str, Any]], None]] = {
@@ -189,7 +190,20 @@ class PreprocessProgress:
         frames = int(info.get("feature_frames", 0) or 0)
         if frames:
             self._features = self.display.add_task("SIFT key frames", total=frames)
-        self._pairs = self.display.add_task("pairs", total=pairs, completed=self.reused_pairs, info=self._info())
+        self.kept = int(info.get("reused_kept", 0) or 0)  # the summary's kept count includes them too
+        # the pairs bar starts with its own work (the first warps: the first finished unit, or with
+        # --rotations graph the first averaging), so its rate and ETA are not those of the SIFT and
+        # two-view phases before it
+        self._pairs_total = pairs
+        if self._pairs is not None:  # an event before the plan made it (not in a run: its events come after)
+            self.display.update(self._pairs, total=pairs, completed=self.reused_pairs)
+
+    def _pairs_task(self) -> int:
+        if self._pairs is None:
+            self._pairs = self.display.add_task(
+                "pairs", total=self._pairs_total, completed=self.reused_pairs, info=self._info()
+            )
+        return self._pairs
 
     def _on_features(self, info: dict[str, Any]) -> None:
         if self._features is not None:
@@ -203,6 +217,7 @@ class PreprocessProgress:
         self.display.update(self._poses, advance=int(info.get("candidate_pairs", 0) or 0))
 
     def _on_graph(self, info: dict[str, Any]) -> None:
+        self._pairs_task()
         if not self.display.is_live:
             self.display.message(
                 f"{info.get('sequence', '?')}: rotation averaging placed {info.get('frames', '?')} of "
@@ -213,8 +228,7 @@ class PreprocessProgress:
         self.processed += int(info.get("candidate_pairs", 0) or 0)
         self.kept += int(info.get("kept_pairs", 0) or 0)
         self.units_done += 1
-        if self._pairs is not None:
-            self.display.update(self._pairs, advance=int(info.get("candidate_pairs", 0) or 0), info=self._info())
+        self.display.update(self._pairs_task(), advance=int(info.get("candidate_pairs", 0) or 0), info=self._info())
 
     def _on_done(self, info: dict[str, Any]) -> None:
         self.display.stop()

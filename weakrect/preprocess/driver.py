@@ -437,6 +437,7 @@ def _run(out, plans, config, fp, intrinsics, distortion, overwrite, progress, pr
         reused_units=len(reused),
         pairs=pending_pairs + reused_pairs,
         reused_pairs=reused_pairs,
+        reused_kept=sum(r["kept_pairs"] for r in reused),
         sequences=len(plans),
         feature_frames=sum(len(w.feature_keys) for w in work),
     )
