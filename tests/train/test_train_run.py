@@ -241,6 +241,17 @@ def test_a_second_run_into_a_busy_out_is_refused(synth, tmp_path):
     assert train(_config(synth, run, steps=2)).step == 2
 
 
+def test_a_dataset_or_a_foreign_folder_is_refused_as_out(synth, tmp_path):
+    with pytest.raises(InputError, match="dataset folder"):
+        train(_config(synth, synth["dataset"], steps=1))
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "todo.txt").write_text("x")
+    with pytest.raises(InputError, match="holds no training run"):
+        train(_config(synth, notes, steps=1))
+    assert sorted(p.name for p in notes.iterdir()) == ["todo.txt"]
+
+
 def test_a_run_stopped_before_its_first_checkpoint_starts_again(synth, tmp_path):
     run = tmp_path / "run"
     train(_config(synth, run, steps=2))

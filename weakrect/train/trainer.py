@@ -400,6 +400,7 @@ def train(
     run = Path(cfg.out)
     if run.exists() and not run.is_dir():
         raise InputError(f"--out {run} exists and is not a folder")
+    _refuse_foreign_out(run)
     run.mkdir(parents=True, exist_ok=True)
     # one run at a time in a folder: a second would take the first's records for a dead run's
     lock = acquire_lock(run, "--out")
@@ -411,6 +412,22 @@ def train(
     finally:
         torch.set_num_threads(previous_threads)
         lock.release()
+
+
+# what a training run keeps in its folder (beside what the experiment adds to its runs' folders)
+RUN_FILES = ("config.json", "metrics.jsonl", MODEL, CHECKPOINT_DIR)
+
+
+def _refuse_foreign_out(run: Path) -> None:
+    """InputError when ``--out`` is a dataset (its manifest.json) or a non-empty folder that holds
+    nothing of a training run: a run's files would be mixed into someone else's."""
+    if not run.is_dir():
+        return
+    if (run / "manifest.json").exists():
+        raise InputError(f"--out {run} is a dataset folder (it holds manifest.json); choose another --out")
+    entries = [p for p in run.iterdir() if p.name != ".weakrect"]
+    if entries and not any((run / name).exists() for name in RUN_FILES):
+        raise InputError(f"--out {run} is a non-empty folder that holds no training run; choose an empty or new one")
 
 
 def _no_progress(event: str, **info: Any) -> None:
