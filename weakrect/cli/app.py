@@ -92,7 +92,9 @@ def main(verbose: bool) -> None:
         format="%(levelname)s: %(message)s",
         handlers=[StderrHandler()],  # sys.stderr as it is at each message: above a live progress bar
     )
-    logging.getLogger("distributed").setLevel(logging.WARNING)
+    # other libraries' INFO lines (dask's, torch's FakeTensor cache statistics at exit) are not ours
+    for name in ("distributed", "torch"):
+        logging.getLogger(name).setLevel(logging.WARNING)
     if threading.current_thread() is threading.main_thread():
         # SIGTERM stops as Ctrl-C does (training saves first), never with a native stack dump
         signal.signal(signal.SIGTERM, _terminate)

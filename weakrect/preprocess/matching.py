@@ -36,6 +36,7 @@ class MatchingConfig:
 
     def validate(self) -> None:
         check(self, "max_keypoints", self.max_keypoints >= 0, "must be >= 0")
+        check(self, "contrast_threshold", self.contrast_threshold > 0, "must be > 0")
         check(self, "ratio", 0 < self.ratio <= 1, "must be in (0, 1]")
         check(self, "gms_threshold", self.gms_threshold > 0, "must be > 0")
 
