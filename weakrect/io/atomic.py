@@ -4,6 +4,7 @@ so a crash never leaves a file under its final name that looks complete but is n
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -75,6 +76,11 @@ def atomic_folder(path: str | os.PathLike) -> Iterator[Path]:
     remove it. ``path`` must not exist or be an empty folder (the caller checks); the folder gets the
     permissions of one made by ``mkdir`` (not ``mkdtemp``'s 0700)."""
     path = Path(path)
+    for above in [path.parent, *path.parent.parents]:  # the nearest existing folder above must be one
+        if above.exists():
+            if not above.is_dir():
+                raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(above))
+            break
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     try:
