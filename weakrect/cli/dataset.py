@@ -47,7 +47,7 @@ def inspect_command(dataset: str, sheet: str | None, num_pairs: int) -> None:
     check_datasets((dataset,))
     with ui.ProgressDisplay(unit="pairs") as display:
         task = display.add_task(f"verifying {dataset}", total=None)
-        report = verify(dataset, progress=lambda done, total: display.update(task, completed=done, total=total))
+        report = verify(dataset, progress=lambda done, total: display.update(task, completed=done, total=total or None))
     print_summary(report["manifest"])
     if report["problems"]:
         for problem in report["problems"]:
@@ -99,7 +99,7 @@ def export_command(dataset: str, directory: str, format_: str, val_fraction: flo
             format_,
             val_fraction=val_fraction,
             jpeg_quality=jpeg_quality,
-            progress=lambda done, total: display.update(task, completed=done, total=total),
+            progress=lambda done, total: display.update(task, completed=done, total=total or None),
         )
     elapsed = time.monotonic() - t0
     t = ui.table(["sequence", "folder", "pairs", "split"])
