@@ -156,7 +156,8 @@ class RectifiedPair:
     ``H0``, ``H1``: (3, 3) maps from undistorted source pixels to stored pixels. ``reason``: the
     rejection reason (one of ``weakrect.preprocess.filters.REASONS``), None when kept.
     ``measurements``: num_matches, num_inliers, inlier_ratio, parallax_px, ambiguity_deg,
-    rotation_deg, and for kept pairs crop, crop_fraction, aspect_distortion.
+    inlier_coverage (the share of the frame the inliers' convex hull covers), rotation_deg, and for
+    kept pairs crop, crop_fraction, aspect_distortion.
     """
 
     image0: np.ndarray | None
@@ -248,6 +249,7 @@ def rectify_pair(
         "inlier_ratio": float(view.num_inliers / view.num_matches) if view.num_matches else 0.0,
         "parallax_px": float(view.parallax_px),
         "ambiguity_deg": float(view.ambiguity_deg),
+        "inlier_coverage": float(view.coverage),
     }
     if view.R is not None:
         from .geometry import rotation_angle_deg

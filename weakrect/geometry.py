@@ -274,6 +274,16 @@ def pose_from_essential(
     return best
 
 
+def hull_coverage(points: np.ndarray, image_size: tuple[int, int]) -> float:
+    """The share of the frame (``image_size`` (width, height)) that the convex hull of ``points``
+    (N, 2) px covers: 0 for fewer than three points. Matches crowded into a small patch of the view
+    constrain the relative pose badly (its rotation trades off against its translation)."""
+    if len(points) < 3:
+        return 0.0
+    hull = cv2.convexHull(np.ascontiguousarray(points, dtype=np.float32))
+    return float(cv2.contourArea(hull)) / float(image_size[0] * image_size[1])
+
+
 def msac_cost(errors_px: np.ndarray, threshold_px: float) -> float:
     """Truncated quadratic (MSAC) cost of residuals: how well a hypothesis explains all matches."""
     return float(np.square(np.minimum(errors_px, threshold_px)).sum())

@@ -204,3 +204,36 @@ def test_a_second_ransac_flags_a_pair_whose_matches_leave_the_rotation_loose(sev
     assert sum(e is not None for e in loose_on) <= 8 and far_on <= far_off // 2
     firm_off, firm_on = errors(20, 30, off), errors(20, 30, on)
     assert None not in firm_on and firm_on == firm_off and max(firm_on) < 0.5
+
+
+def test_matches_crowded_into_a_patch_of_the_view_make_the_pose_ambiguous(seven_scenes):
+    """7-Scenes frames 55 and 70 at the 7scenes preset: 95 inliers, all in a tenth of the frame, and
+    a pose 8.9 deg from the ground truth that no rival contradicts (the rotation trades off against the
+    translation when the matches cover so little of the view). The coverage check rejects it as
+    ambiguous; a pair of the same frames 10 apart, its matches spread over the view, is kept."""
+    import cv2
+
+    from weakrect.preprocess import matching, pair
+    from weakrect.preprocess.sampling import pair_seed
+
+    K = np.loadtxt(seven_scenes / "camera-intrinsics.txt")
+    preset = {"sampling": {"every": 5}, "matching": {"gms_threshold": 5.0}}
+    on = PreprocessConfig.from_dict(preset)
+    off = PreprocessConfig.from_dict({**preset, "filter": {"min_inlier_coverage": 0.0}})
+    names = {i: f"frame-{i:06d}.color.jpg" for i in (55, 65, 70)}
+    feats = {
+        i: matching.extract_features(cv2.imread(str(seven_scenes / n), cv2.IMREAD_GRAYSCALE), on.matching)
+        for i, n in names.items()
+    }
+
+    def view(i, j, cfg):
+        v = pair.two_view(feats[i], feats[j], K, None, (640, 480), cfg, pair_seed("seq-01", names[i], names[j]))
+        R_gt, _ = gt_relative(seven_scenes, names[i], names[j])
+        return v, geometry.rotation_angle_deg(v.R @ R_gt.T)
+
+    loose, err = view(55, 70, off)
+    assert loose.reason is None and err > 5 and loose.coverage < 0.15  # kept without the check, far off
+    assert view(55, 70, on)[0].reason == "degenerate"
+    firm, err = view(55, 65, on)
+    assert firm.reason is None and err < 1.5 and firm.coverage > 0.3
+    assert geometry.hull_coverage(np.array([[0, 0], [320, 0], [320, 240], [0, 240], [100, 100.0]]), (640, 480)) == 0.25

@@ -244,7 +244,11 @@ REASON_TEXT = {
     "estimation_failed": ("failed", "estimation failed"),
     "too_few_inliers": ("inliers", "too few inliers"),
     "low_inlier_ratio": ("inl.ratio", "low inlier ratio"),
-    "degenerate": ("ambiguous", "the rotation is ambiguous (a planar view, or a second RANSAC finds another pose)"),
+    "degenerate": (
+        "ambiguous",
+        "the rotation is ambiguous (a planar view, a second RANSAC finds another pose, or the inliers crowd a "
+        "small patch of the frame)",
+    ),
     "graph_inconsistent": ("graph", "the pair's matches contradict the rotation the sequence graph gives it"),
     "low_parallax": ("parallax", "too little translation (near-pure rotation or static)"),
     "crop_too_small": ("crop", "overlap crop too small"),

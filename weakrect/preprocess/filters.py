@@ -43,6 +43,11 @@ class FilterConfig:
     min_inliers: int = setting(60, "Reject pairs with fewer essential-matrix inliers.")
     min_inlier_ratio: float = setting(0.5, "Reject pairs with inliers / matches below this.")
     min_parallax_px: float = setting(2.0, "Reject pairs whose median flow without rotation is below this, px.")
+    min_inlier_coverage: float = setting(
+        0.15,
+        "Reject pairs whose inliers' convex hull covers less of the frame than this share: matches in a "
+        "small patch of the view let the rotation trade off against the translation (counted as ambiguous).",
+    )
     max_ambiguity_deg: float = setting(
         1.0, "Reject pairs whose rotation an equally supported planar rival contradicts by more than this, deg."
     )
@@ -64,6 +69,7 @@ class FilterConfig:
         check(self, "min_inliers", self.min_inliers >= 5, "must be >= 5")
         check(self, "min_inlier_ratio", 0 <= self.min_inlier_ratio <= 1, "must be in [0, 1]")
         check(self, "max_ambiguity_deg", self.max_ambiguity_deg >= 0, "must be >= 0")
+        check(self, "min_inlier_coverage", 0 <= self.min_inlier_coverage < 1, "must be in [0, 1)")
         check(self, "rival_cost_ratio", self.rival_cost_ratio >= 1, "must be >= 1")
         check(self, "min_graph_support", 0 <= self.min_graph_support <= 1, "must be in [0, 1]")
         check(self, "min_parallax_px", self.min_parallax_px >= 0, "must be >= 0")
@@ -72,14 +78,22 @@ class FilterConfig:
 
 
 def pose_rejection(
-    num_matches: int, num_inliers: int, ambiguity_deg: float, parallax_px: float, config: FilterConfig
+    num_matches: int,
+    num_inliers: int,
+    ambiguity_deg: float,
+    parallax_px: float,
+    config: FilterConfig,
+    coverage: float | None = None,
 ) -> str | None:
-    """The reason a pair's pose is not good enough, or None."""
+    """The reason a pair's pose is not good enough, or None. ``coverage``: the share of the frame the
+    inliers' convex hull covers (None: not checked, as for a rotation the sequence graph gives)."""
     if num_inliers < config.min_inliers:
         return TOO_FEW_INLIERS
     if num_inliers < config.min_inlier_ratio * num_matches:
         return LOW_INLIER_RATIO
     if ambiguity_deg > config.max_ambiguity_deg:
+        return DEGENERATE
+    if coverage is not None and coverage < config.min_inlier_coverage:
         return DEGENERATE
     if parallax_px < config.min_parallax_px:
         return LOW_PARALLAX

@@ -39,6 +39,7 @@ class TwoView:
     num_inliers: int = 0
     ambiguity_deg: float = 0.0
     parallax_px: float = 0.0
+    coverage: float = 0.0  # share of the frame the inliers' convex hull covers
     reason: str | None = None
     rivals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
 
@@ -97,6 +98,7 @@ def two_view(
     view.parallax_px = (
         float(np.median(geometry.rotation_removed_parallax_px(p0[inl], p1[inl], K, pose.R))) if inl.any() else 0.0
     )
+    view.coverage = geometry.hull_coverage(p0[inl], image_size)
     planar = geometry.planar_rivals(
         p0[inl], p1[inl], K, pose.R, pose.t, config.pose.max_error_px, config.filter.rival_cost_ratio
     )
@@ -104,7 +106,7 @@ def two_view(
     view.ambiguity_deg = geometry.planar_ambiguity_deg(pose.R, view.rivals)
     timings["pose"] += time.perf_counter() - t0
     view.reason = filters.pose_rejection(
-        view.num_matches, view.num_inliers, view.ambiguity_deg, view.parallax_px, config.filter
+        view.num_matches, view.num_inliers, view.ambiguity_deg, view.parallax_px, config.filter, view.coverage
     )
     return view
 
