@@ -276,3 +276,13 @@ def test_a_resumed_runs_pairs_line_counts_the_reused_pairs_kept(monkeypatch):
         bar("plan", units=3, reused_units=2, pairs=9, reused_pairs=6, reused_kept=4, sequences=1, feature_frames=0)
         bar("unit", candidate_pairs=3, kept_pairs=1)
     assert bar.kept == 5 and "pairs  9/9 (100%)  kept 5, units 3/3" in err.getvalue(), err.getvalue()
+
+
+def test_execution_settings_the_backend_ignores_are_warned_about(small_synthetic, tmp_path, caplog):
+    from conftest import FAST_ARGS
+
+    args = ["preprocess", str(small_synthetic["dir"]), str(tmp_path / "ds"), *FAST_ARGS]
+    with caplog.at_level("WARNING", logger="weakrect"):
+        r = CliRunner().invoke(main, [*args, "--backend", "sequential", "--jobs", "4", "--scheduler", "tcp://h:1"])
+    assert r.exit_code == 0, r.output
+    assert "--jobs 4 is ignored" in caplog.text and "--scheduler tcp://h:1 is ignored" in caplog.text

@@ -86,6 +86,7 @@ def preprocess_command(
     if print_config:
         click.echo(to_toml(to_dict(config), f"weakrect preprocess settings (preset {preset})"), nl=False)
         return
+    _warn_ignored_execution(config.execution)
     K = parse_intrinsics_option(intrinsics) if intrinsics else None
     dist = parse_distortion_option(distortion) if distortion else None
     ctx.meta["interrupt_hint"] = "Finished units are kept; run the same command again to resume."
@@ -132,6 +133,15 @@ def workers_text(execution: ExecutionConfig) -> str:
     if execution.backend == "sequential" or jobs == 1:
         return "in this process"
     return f"{jobs} workers" + (" (all cores)" if execution.jobs == -1 else "")
+
+
+def _warn_ignored_execution(execution: Any) -> None:
+    """Say so when the backend chosen ignores a setting (a warning, not an error: a configuration fed
+    back from a cluster run holds its scheduler, and a local rerun of it only changes the backend)."""
+    if execution.scheduler and execution.backend != "dask":
+        log.warning("--scheduler %s is ignored: it applies to --backend dask only", execution.scheduler)
+    if execution.backend == "sequential" and execution.jobs not in (1, -1):
+        log.warning("--jobs %d is ignored: --backend sequential runs one task at a time", execution.jobs)
 
 
 class PreprocessProgress:
