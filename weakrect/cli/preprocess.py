@@ -157,7 +157,6 @@ class PreprocessProgress:
         self._video: int | None = None
         self._features: int | None = None
         self._pairs: int | None = None
-        self._pairs_total = 0
         self._poses: int | None = None
         self.display_total_pairs: int | None = None
         self._handlers: dict[str, Callable[[dict[str, Any]], None]] = {
@@ -204,14 +203,13 @@ class PreprocessProgress:
         # the pairs bar starts with its own work (the first warps: the first finished unit, or with
         # --rotations graph the first averaging), so its rate and ETA are not those of the SIFT and
         # two-view phases before it
-        self._pairs_total = pairs
         if self._pairs is not None:  # an event before the plan made it (not in a run: its events come after)
             self.display.update(self._pairs, total=pairs, completed=self.reused_pairs)
 
     def _pairs_task(self) -> int:
         if self._pairs is None:
             self._pairs = self.display.add_task(
-                "pairs", total=self._pairs_total, completed=self.reused_pairs, info=self._info()
+                "pairs", total=self.display_total_pairs or 0, completed=self.reused_pairs, info=self._info()
             )
         return self._pairs
 

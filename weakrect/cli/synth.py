@@ -7,7 +7,6 @@ from pathlib import Path
 
 import click
 
-from ..errors import InputError
 from ..io import atomic
 from . import ui
 from .app import main
@@ -31,11 +30,8 @@ def synth_command(
     appears there only when every frame is written."""
     from .. import synthetic
 
-    out = Path(out_dir)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(f"{out} exists and is not an empty folder; synth writes a whole sequence into a new one")
     t0 = time.monotonic()
-    with ui.ProgressDisplay() as display, atomic.atomic_folder(out) as tmp:
+    with ui.ProgressDisplay() as display, atomic.atomic_folder(Path(out_dir)) as tmp:
         task = display.add_task("rendering", total=frames)
 
         def progress(i: int, n: int) -> None:

@@ -72,9 +72,7 @@ def export_sc_depth(
         raise ConfigError("--val-fraction must be in [0, 1)")
     if not 0 <= jpeg_quality <= 100:
         raise ConfigError("--jpeg-quality must be 0-100")
-    out_dir = Path(out_dir).resolve()
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
-        raise InputError(f"{out_dir} exists and is not an empty folder")
+    out_dir = Path(out_dir).resolve()  # must be new or empty: atomic_folder refuses anything else
     manifest = load_manifest(dataset)
     total = sum(int(shard.get("num_pairs", 0)) for shard in manifest["shards"])
 

@@ -132,21 +132,12 @@ def write_shard(
                 g.attrs[key] = value
 
 
-def read_unit_attrs(path: str | os.PathLike, verify: bool = False) -> dict[str, Any]:
-    """The ``unit`` attributes of a finished shard (raises DatasetError when unreadable). With
-    ``verify``, every pair is read back too (its checksums checked) and counted against the unit's
-    ``kept_pairs``: what a rerun does before it trusts a shard."""
+def read_unit_attrs(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``unit`` attributes of a finished shard (raises DatasetError when unreadable)."""
     try:
         with h5py.File(path, "r") as f:
-            attrs = json.loads(f.attrs["unit"])
-            if verify:
-                groups = pair_groups(f)
-                for group in groups:
-                    read_pair(f, group)
-                if len(groups) != int(attrs.get("kept_pairs", len(groups))):
-                    raise DatasetError(f"shard {path} holds {len(groups)} pairs, its unit says {attrs['kept_pairs']}")
-            return attrs
-    except (OSError, KeyError, ValueError, RuntimeError) as exc:
+            return json.loads(f.attrs["unit"])
+    except (OSError, KeyError, ValueError) as exc:
         raise DatasetError(f"shard {path} is unreadable: {exc}") from exc
 
 

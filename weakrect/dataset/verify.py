@@ -39,21 +39,31 @@ def verify(dataset: str | Path, progress: Callable[[int, int], None] | None = No
             problems.append(f"{entry['path']}: missing")
             continue
         try:
-            with h5py.File(path, "r") as f:
-                groups = shards.pair_groups(f)
-                summed = sum(_check_pair(f, group) for group in groups)
-        except (OSError, KeyError, ValueError, DatasetError) as exc:
+            count, summed = check_shard(path)
+        except DatasetError as exc:
             problems.append(f"{entry['path']}: unreadable ({exc})")
             continue
-        if len(groups) != expected:
-            problems.append(f"{entry['path']}: {len(groups)} pairs, manifest says {expected}")
-        total += len(groups)
+        if count != expected:
+            problems.append(f"{entry['path']}: {count} pairs, manifest says {expected}")
+        total += count
         checksummed += summed
         if progress is not None:
             progress(total, int(manifest.get("num_pairs", 0)))
     if total != int(manifest.get("num_pairs", total)) and not problems:
         problems.append(f"{total} pairs in the shards, manifest says {manifest['num_pairs']}")
     return {"manifest": manifest, "pairs": total, "checksummed_pairs": checksummed, "problems": problems}
+
+
+def check_shard(path: str | Path) -> tuple[int, int]:
+    """Read every pair of one shard completely (checksums checked where it has them): its number of
+    pairs, and how many of them were checked against checksums. DatasetError when it does not read
+    back (what ``inspect`` reports, and what a rerun of ``preprocess`` redoes instead of reusing)."""
+    try:
+        with h5py.File(path, "r") as f:
+            groups = shards.pair_groups(f)
+            return len(groups), sum(_check_pair(f, group) for group in groups)
+    except (OSError, KeyError, ValueError) as exc:
+        raise DatasetError(str(exc)) from exc
 
 
 def _check_pair(f: h5py.File, group: str) -> bool:

@@ -13,6 +13,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from ..errors import InputError
+
 PARTIAL_SUFFIX = ".partial"
 
 
@@ -73,9 +75,11 @@ def fsync_dir(path: str | os.PathLike) -> None:
 def atomic_folder(path: str | os.PathLike) -> Iterator[Path]:
     """Build a folder under a fresh hidden name beside ``path`` (``.NAME.XXXX.partial``, never a
     folder of the user's) and rename it to ``path`` when the block ends without an exception; else
-    remove it. ``path`` must not exist or be an empty folder (the caller checks); the folder gets the
-    permissions of one made by ``mkdir`` (not ``mkdtemp``'s 0700)."""
+    remove it. InputError unless ``path`` is new or an empty folder; the folder gets the permissions of
+    one made by ``mkdir`` (not ``mkdtemp``'s 0700)."""
     path = Path(path)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise InputError(f"{path} exists and is not an empty folder")
     for above in [path.parent, *path.parent.parents]:  # the nearest existing folder above must be one
         if above.exists():
             if not above.is_dir():

@@ -17,7 +17,6 @@ The run, stage by stage:
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 import time
@@ -33,8 +32,9 @@ from .. import hardware
 from .._version import __version__
 from ..config import fingerprint, to_dict
 from ..dataset import shards
-from ..dataset.manifest import MANIFEST, write_manifest
-from ..errors import InputError, WeakrectError
+from ..dataset.manifest import load_manifest, write_manifest
+from ..dataset.verify import check_shard
+from ..errors import DatasetError, InputError, WeakrectError
 from ..io import video
 from ..io.frames import image_size_from_header
 from ..io.intrinsics import OFF_CENTRE, SCALE_K_HINT, off_centre, principal_point_outside
@@ -231,7 +231,10 @@ def _reusable(path: Path, fp: str) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     try:
-        attrs = shards.read_unit_attrs(path, verify=True)
+        attrs = shards.read_unit_attrs(path)
+        count, _ = check_shard(path)  # inspect's own check of every pair
+        if count != int(attrs.get("kept_pairs", count)):
+            raise DatasetError(f"it holds {count} pairs, its unit says {attrs['kept_pairs']}")
     except Exception as exc:  # an unreadable or damaged shard is redone, never trusted
         log.warning("redoing %s: %s", path.name, exc)
         attrs = None
@@ -333,9 +336,9 @@ def _keep_finished_graphs(out: Path, plans: list[SequencePlan], pending: set[str
     from the manifest the same configuration wrote before (OUTPUT held another one's is cleared
     first): nothing of the sequence runs again, and its pose caches are gone."""
     try:
-        previous = json.loads((out / MANIFEST).read_text())
+        previous = load_manifest(out)
         graphs = {s["name"]: s.get("graph") for s in previous.get("sequences", [])}
-    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+    except (DatasetError, TypeError, KeyError, AttributeError):
         return  # no finished run before (or an unreadable manifest, rewritten at the end)
     for plan in plans:
         if plan.sequence.name not in pending and plan.graph is None:

@@ -39,12 +39,12 @@ from torch import nn
 
 from .._version import __version__
 from ..config import fingerprint, to_dict
-from ..dataset.manifest import load_manifest
+from ..dataset.manifest import MANIFEST, load_manifest
 from ..dataset.reader import list_pairs
 from ..dataset.split import split_pairs
 from ..errors import ConfigError, InputError, Terminated, WeakrectError
 from ..io import atomic
-from ..io.lock import acquire_lock
+from ..io.lock import STATE_DIR, acquire_lock
 from . import losses
 from .config import DEFAULT_EPOCHS, DataConfig, ModelConfig, TrainConfig, build_config, sectioned
 from .data import IMAGE_MEAN, IMAGE_STD, Augmentation, PairDataset, make_loader
@@ -423,9 +423,9 @@ def _refuse_foreign_out(run: Path) -> None:
     nothing of a training run: a run's files would be mixed into someone else's."""
     if not run.is_dir():
         return
-    if (run / "manifest.json").exists():
+    if (run / MANIFEST).exists():
         raise InputError(f"--out {run} is a dataset folder (it holds manifest.json); choose another --out")
-    entries = [p for p in run.iterdir() if p.name != ".weakrect"]
+    entries = [p for p in run.iterdir() if p.name != STATE_DIR]
     if entries and not any((run / name).exists() for name in RUN_FILES):
         raise InputError(f"--out {run} is a non-empty folder that holds no training run; choose an empty or new one")
 
