@@ -360,6 +360,22 @@ def test_pair_dataset_sources_and_augmentation(dataset):
     second = next(iter(DataLoader(aug, batch_size=n, num_workers=0)))
     assert first["index"].tolist() == second["index"].tolist() == list(range(n))
     assert not (first["img0"] == second["img0"]).all()
+    # R: the stored cameras' rotation R1 R R0^T, mirrored (M R M) with the images by a flip
+    from weakrect.train.data import Augmentation
+
+    M = np.diag([-1.0, 1.0, 1.0])
+    flipped = weakrect.PairDataset(dataset, augment=Augmentation(flip_prob=1.0), shuffle=False)
+    for i in range(n):
+        rec = opened[i]
+        expected = rec.R1 @ rec.R @ rec.R0.T
+        assert np.allclose(plain[i]["R"].numpy(), expected, atol=1e-6)
+        assert np.allclose(flipped.at(i)["R"].numpy(), M @ expected @ M, atol=1e-6)
+    # (the pairs are rectified, R about I; a turn about y shows the mirror: its sign changes)
+    turn = np.array([[np.cos(0.1), 0, np.sin(0.1)], [0, 1, 0], [-np.sin(0.1), 0, np.cos(0.1)]])
+    images = [np.zeros((STORED[1], STORED[0], 3), np.float32)] * 2
+    *_, mirrored = Augmentation(flip_prob=1.0).apply(images, opened[0].K, np.random.default_rng(0), turn)
+    *_, kept = Augmentation(flip_prob=0.0).apply(images, opened[0].K, np.random.default_rng(0), turn)
+    assert np.allclose(mirrored, turn.T) and np.array_equal(kept, turn)
     with pytest.raises(InputError):
         weakrect.PairDataset([dataset, 3])
     with pytest.raises(InputError):

@@ -233,6 +233,31 @@ def test_arn_rectifies_frame_1_by_the_predicted_rotation(views):
     assert photo([(i0, i_rot, -euler), (i_rot, i0, euler)]) > unrectified
 
 
+def test_stored_rotation_replaces_the_pose_networks(views):
+    """``model.pose_rotation = "stored"``: the losses warp with the samples' R (here frame 0 rotated in
+    place by EULER) and the pose network's translation; its rotation no longer counts. With the
+    rotation given, frame 0's true depth and a zero translation explain the rotated view (in both
+    directions of the loss: R one way, R^T back); the pose network's own identity rotation does not."""
+    from weakrect.errors import ConfigError
+
+    i0, i_rot = views["i0"], views["i_rot"]
+    R = geometry.euler2mat(torch.tensor([EULER]))
+    stored = build_config(datasets=["u"], out="u", model={"pose_rotation": "stored"}, loss={"auto_mask": False})
+    learned = build_config(datasets=["u"], out="u", loss={"auto_mask": False})
+    model = _stub_model(views, None)
+
+    def photo(cfg, rotation=None):
+        return float(training_losses(model, i0, i_rot, views["K"], cfg, R=rotation)["photo"])
+
+    assert photo(stored, R) < 0.4 * photo(learned)
+    assert photo(stored, torch.eye(3)[None]) == pytest.approx(photo(learned), rel=1e-5)
+    assert photo(stored, R.transpose(1, 2)) > 2.5 * photo(stored, R)  # the inverse doubles the rotation
+    with pytest.raises(ConfigError, match="stored rotation"):
+        photo(stored)
+    with pytest.raises(ConfigError, match="ARN"):
+        build_config(datasets=["u"], out="u", model={"pose_rotation": "stored", "arn": True})
+
+
 class _LinearARN(nn.Module):
     """A differentiable stand-in: ``bias + w * mean(a - b)``; keeps its outputs (with their grads)."""
 

@@ -179,13 +179,13 @@ def test_default_augmentation_is_the_references_flip_and_zoom(views):
     flat = [np.broadcast_to(np.float32([0.3, 0.5, 0.7]), (H, W, 3)).copy() for _ in range(2)]
     ratios = []
     for i in range(20):
-        images, K_aug = Augmentation().apply(list(flat), K, np.random.default_rng([1, i]))
+        images, K_aug, _ = Augmentation().apply(list(flat), K, np.random.default_rng([1, i]))
         assert all(np.allclose(im, flat[0], atol=1e-6) for im in images)
         sx, sy = abs(K_aug[0, 0]) / K[0, 0], K_aug[1, 1] / K[1, 1]
         assert 1.0 <= sx <= 1.15 + 0.01 and 1.0 <= sy <= 1.15 + 0.01
         ratios.append(sx / sy)
     assert np.ptp(ratios) > 0.05  # the two zooms are drawn apart
-    jittered, _ = Augmentation(brightness=0.2, contrast=0.2, saturation=0.2).apply(
+    jittered, _, _ = Augmentation(brightness=0.2, contrast=0.2, saturation=0.2).apply(
         list(flat), K, np.random.default_rng([1, 0])
     )
     assert np.abs(jittered[0] - flat[0]).max() > 1e-3

@@ -145,3 +145,27 @@ def test_pose_scale_multiplies_the_pose_output_and_must_be_positive():
     assert resolve_train_config(PAIR_RECIPE, base_cfg).model.pose_scale == 0.01
     with pytest.raises(ConfigError, match="pose_scale"):
         resolve_train_config(PAIR_RECIPE, base_cfg, {"model": {"pose_scale": 0.0}})
+
+
+def test_rotation_gain_multiplies_the_rotation_outputs_alone():
+    """``model.rotation_gain`` (1 by default, the references' head) scales the pose network's three
+    rotation outputs and leaves its translation, the depth network and the default model as they were."""
+    from weakrect.errors import ConfigError
+    from weakrect.train.config import PAIR_RECIPE, resolve_train_config
+    from weakrect.train.trainer import SCDepth
+
+    torch.manual_seed(0)
+    reference, gained = SCDepth(), SCDepth(rotation_gain=5.0)
+    gained.load_state_dict(reference.state_dict())
+    x, y = torch.randn(2, 3, H, W), torch.randn(2, 3, H, W)
+    with torch.no_grad():
+        base, out = reference.pose_net(x, y), gained.pose_net(x, y)
+    torch.testing.assert_close(out[:, :3], base[:, :3])
+    torch.testing.assert_close(out[:, 3:], 5 * base[:, 3:])
+    assert float(base[:, 3:].abs().max()) > 0
+    base_cfg = {"datasets": ["d"], "out": "o"}
+    cfg = resolve_train_config(PAIR_RECIPE, base_cfg, {"model": {"rotation_gain": 5.0}})
+    assert SCDepth.from_config(cfg.model).pose_net.rotation_gain == 5.0
+    assert resolve_train_config(PAIR_RECIPE, base_cfg).model.rotation_gain == 1.0
+    with pytest.raises(ConfigError, match="rotation_gain"):
+        resolve_train_config(PAIR_RECIPE, base_cfg, {"model": {"rotation_gain": -1.0}})

@@ -78,6 +78,22 @@ class ModelConfig:
         "Factor on the pose network's output (radians and translation units); the references' 0.01 makes a "
         "5 deg turn a raw output of about 9.",
     )
+    rotation_gain: float = setting(
+        1.0,
+        "Extra factor on the pose network's three rotation outputs alone, on top of pose_scale (1, the "
+        "references'). Where the depth starts (disparity about 5, depth 0.2 in the network's unit) a raw "
+        "translation output moves a pixel five times as far as a raw rotation output does; 5 evens that.",
+        cli=False,
+    )
+    pose_rotation: str = setting(
+        "learned",
+        "The rotation the losses warp with: learned (the pose network's, as the references) or stored (the "
+        "dataset's own, R1 R R0^T: the estimated rotation of a raw dataset's pair, about the identity in a "
+        "rectified one; the pose network then learns the translation alone). A check of how much of the raw "
+        "arm's failure is learning the rotation; not with the ARN.",
+        choices=("learned", "stored"),
+        cli=False,
+    )
 
     upsample: str = setting(
         "nearest",
@@ -87,6 +103,8 @@ class ModelConfig:
 
     def validate(self) -> None:
         check(self, "pose_scale", self.pose_scale > 0, "must be positive")
+        check(self, "rotation_gain", self.rotation_gain > 0, "must be positive")
+        check(self, "pose_rotation", not (self.arn and self.pose_rotation == "stored"), "stored cannot go with the ARN")
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Weakrect shards as a PyTorch dataset of (image0, image1, K) training samples, with augmentation.
+"""Weakrect shards as a PyTorch dataset of (image0, image1, K, R) training samples, with augmentation.
 
 Sampling is a pure function of a *stream position*: position p is item ``perm_e[p mod n]`` of epoch
 ``e = p // n`` (``perm_e`` a permutation seeded by (seed, e)), augmented with a generator seeded by
@@ -126,8 +126,10 @@ class Augmentation:
     saturation: float = 0.0
 
     def apply(
-        self, images: list[np.ndarray], K: np.ndarray, rng: np.random.Generator
-    ) -> tuple[list[np.ndarray], np.ndarray]:
+        self, images: list[np.ndarray], K: np.ndarray, rng: np.random.Generator, R: np.ndarray | None = None
+    ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray | None]:
+        """The augmented images, their K and the pair's rotation ``R`` between the two images' cameras
+        (mirrored with them, ``M R M``; None stays None)."""
         # Draw every number first so that the stream of draws does not depend on the branches taken.
         flip = rng.random() < self.flip_prob
         scale = tuple(rng.uniform(1.0, self.max_scale, size=2))
@@ -136,11 +138,14 @@ class Augmentation:
         jitter = rng.uniform(-1, 1, size=3) * amounts + 1.0
         if flip:
             images, K = flip_horizontal(images, K)
+            if R is not None:
+                M = np.diag([-1.0, 1.0, 1.0])
+                R = M @ R @ M
         if self.max_scale > 1.0:
             images, K = scale_and_crop(images, K, scale, x0, y0)
         if any(amounts):
             images = color_jitter(images, *jitter)
-        return images, K
+        return images, K, R
 
 
 # --- the dataset ------------------------------------------------------------------------------------
@@ -176,12 +181,14 @@ def _augmentation(augment: bool | Augmentation | None) -> Augmentation | None:
 class PairDataset(Dataset):
     """A torch Dataset of stored pairs with their intrinsics, for any DataLoader (workers included).
 
-    Samples are ``{"img0", "img1": (3, H, W) float32, "K": (3, 3) float32, "index": int}``:
+    Samples are ``{"img0", "img1": (3, H, W) float32, "K", "R": (3, 3) float32, "index": int}``:
     ``img0`` and ``img1`` are RGB normalised by :func:`normalize` (augmented first, in [0, 1]), so
     their values lie in [-0.45 / 0.225, 0.55 / 0.225] = [-2, 2.44]; ``denormalize`` gives [0, 1] back.
     ``K`` is the pinhole matrix of the returned images in pixels (OpenCV convention: the centre of
-    the top-left pixel is (0, 0)), resized and augmented with them; ``index`` is the stored pair's
-    position in ``refs`` (``read(index)`` gives the stored pair).
+    the top-left pixel is (0, 0)), resized and augmented with them; ``R`` the rotation from img0's
+    camera to img1's that the dataset stores (:func:`stored_rotation`: the estimated one in a raw
+    dataset, about the identity in a rectified one; mirrored with a flip); ``index`` is the stored
+    pair's position in ``refs`` (``read(index)`` gives the stored pair).
 
     ``source``: a dataset folder, a list of them, an open dataset (``weakrect.open_dataset``), or a
     list of ``PairRef``. ``size``: the (width, height) the images are resized to, K scaled to match
@@ -286,15 +293,24 @@ class PairDataset(Dataset):
         when the dataset augments and a position is given, else as stored."""
         images = [np.asarray(pair[k], dtype=np.float32) / 255.0 for k in ("image0", "image1")]
         images, K = resize(images, pair["K"], *self.size)
+        R = stored_rotation(pair)
         if self.augmentation is not None and position is not None:
             rng = np.random.default_rng([self.seed, 1, position])
-            images, K = self.augmentation.apply(images, K, rng)
+            images, K, R = self.augmentation.apply(images, K, rng, R)
         sample = {
             f"img{i}": normalize(torch.from_numpy(np.ascontiguousarray(im.transpose(2, 0, 1))))
             for i, im in enumerate(images)
         }
         sample["K"] = torch.from_numpy(np.asarray(K, dtype=np.float32))
+        sample["R"] = torch.from_numpy(np.asarray(R, dtype=np.float32))
         return sample
+
+
+def stored_rotation(pair: dict[str, Any]) -> np.ndarray:
+    """(3, 3) rotation from the stored image0's camera to image1's, ``R1 @ R @ R0.T``
+    (CONVENTIONS.md): the pair's estimated rotation in a raw dataset (R0 = R1 = I), about the identity
+    in a rectified one."""
+    return np.asarray(pair["R1"], np.float64) @ np.asarray(pair["R"], np.float64) @ np.asarray(pair["R0"], np.float64).T
 
 
 def _worker_init(_: int) -> None:

@@ -138,10 +138,20 @@ class _PairRegressor(nn.Module):
 
 
 class PoseResNet(_PairRegressor):
-    """(B, 3, H, W) x 2 -> (B, 6) pose of camera 0 in camera 1: (tx, ty, tz, rx, ry, rz)."""
+    """(B, 3, H, W) x 2 -> (B, 6) pose of camera 0 in camera 1: (tx, ty, tz, rx, ry, rz).
 
-    def __init__(self, scale: float = POSE_SCALE):
+    ``rotation_gain`` multiplies the three rotation outputs alone (1: the references' head).
+    """
+
+    def __init__(self, scale: float = POSE_SCALE, rotation_gain: float = 1.0):
         super().__init__(6, scale)
+        self.rotation_gain = rotation_gain
+
+    def forward(self, img0: torch.Tensor, img1: torch.Tensor) -> torch.Tensor:
+        out = super().forward(img0, img1)
+        if self.rotation_gain == 1.0:
+            return out
+        return torch.cat([out[:, :3], self.rotation_gain * out[:, 3:]], 1)
 
 
 class RotationNet(_PairRegressor):

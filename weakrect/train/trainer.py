@@ -87,16 +87,18 @@ class TrainResult:
 class SCDepth(nn.Module):
     """The networks of a run: depth, pose and (with ARN) rotation."""
 
-    def __init__(self, arn: bool = False, pose_scale: float = POSE_SCALE, upsample: str = "nearest"):
+    def __init__(
+        self, arn: bool = False, pose_scale: float = POSE_SCALE, upsample: str = "nearest", rotation_gain: float = 1.0
+    ):
         super().__init__()
         self.depth_net = DispResNet(upsample)
-        self.pose_net = PoseResNet(pose_scale)
+        self.pose_net = PoseResNet(pose_scale, rotation_gain)
         self.rotation_net = RotationNet() if arn else None
 
     @classmethod
     def from_config(cls, model: ModelConfig) -> SCDepth:
         """The networks a run's ``[model]`` settings describe (training, and reading its checkpoint back)."""
-        return cls(model.arn, model.pose_scale, model.upsample)
+        return cls(model.arn, model.pose_scale, model.upsample, model.rotation_gain)
 
 
 def resolve_device(name: str | None) -> torch.device:
@@ -114,11 +116,14 @@ def training_losses(
     K: torch.Tensor,
     cfg: TrainConfig,
     generator: torch.Generator | None = None,
+    R: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """The weighted loss and each term for a batch of pairs ((B, 3, H, W) normalised as
     ``data.normalize`` does, which ``PairDataset`` samples are; K (B, 3, 3)). ``generator`` draws the
-    ARN's random fallback rotations. With the ARN, ``rot_before`` and ``rot_after`` (the mean
-    predicted ``|angle|`` before and after rectification, radians) are reported, not optimised."""
+    ARN's random fallback rotations. ``R`` (B, 3, 3), the samples' stored rotation, replaces the pose
+    network's rotation under ``model.pose_rotation = "stored"`` (and is needed there). With the ARN,
+    ``rot_before`` and ``rot_after`` (the mean predicted ``|angle|`` before and after rectification,
+    radians) are reported, not optimised."""
     terms: dict[str, torch.Tensor] = {}
     valid1 = None
     lc = cfg.loss
@@ -153,6 +158,12 @@ def training_losses(
     disps = model.depth_net(torch.cat([img0, img1]))
     poses = model.pose_net(torch.cat([img0, img1]), torch.cat([img1, img0]))
     pose01, pose10 = pose_vec2mat(poses[:b]), pose_vec2mat(poses[b:])
+    if cfg.model.pose_rotation == "stored":  # the dataset's rotation; the network's translation alone learns
+        if R is None:
+            raise ConfigError("model.pose_rotation = stored needs the samples' stored rotation R")
+        R = R.to(pose01)
+        pose01 = torch.cat([R, pose01[:, :, 3:]], 2)
+        pose10 = torch.cat([R.transpose(1, 2), pose10[:, :, 3:]], 2)
     photo = geometry = smooth = img0.new_zeros(())
     h, w = img0.shape[-2:]
     # SC-SfMLearner's multi-scale loss: each coarser scale's depth upsampled (nearest) to the images'
@@ -331,8 +342,8 @@ def _validate(model: SCDepth, dataset: PairDataset, cfg: TrainConfig, device: to
     sums: dict[str, float] = {}
     count = 0
     for batch in make_loader(dataset, cfg.data.batch_size, 0, len(dataset)):
-        img0, img1, K = (batch[k].to(device) for k in ("img0", "img1", "K"))
-        terms = training_losses(model, img0, img1, K, cfg, generator)
+        img0, img1, K, R = (batch[k].to(device) for k in ("img0", "img1", "K", "R"))
+        terms = training_losses(model, img0, img1, K, cfg, generator, R)
         n = batch["img0"].shape[0]
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + float(v) * n
@@ -556,9 +567,9 @@ def _train(
     with _StopFlag() as stop, open(run / "metrics.jsonl", "a") as metrics:
         try:
             for batch in loader:
-                img0, img1, K = (batch[k].to(device, non_blocking=True) for k in ("img0", "img1", "K"))
+                img0, img1, K, R = (batch[k].to(device, non_blocking=True) for k in ("img0", "img1", "K", "R"))
                 with autocast(device, precision):
-                    terms = training_losses(model, img0, img1, K, cfg, generator)
+                    terms = training_losses(model, img0, img1, K, cfg, generator, R)
                 values = {k: float(v.detach()) for k, v in terms.items()}
                 loss = values["loss"]
                 if not math.isfinite(loss):
