@@ -83,7 +83,6 @@ class ModelConfig:
         "Extra factor on the pose network's three rotation outputs alone, on top of pose_scale (1, the "
         "references'). Where the depth starts (disparity about 5, depth 0.2 in the network's unit) a raw "
         "translation output moves a pixel five times as far as a raw rotation output does; 5 evens that.",
-        cli=False,
     )
     pose_rotation: str = setting(
         "learned",
@@ -92,7 +91,6 @@ class ModelConfig:
         "rectified one; the pose network then learns the translation alone). A check of how much of the raw "
         "arm's failure is learning the rotation; not with the ARN.",
         choices=("learned", "stored"),
-        cli=False,
     )
 
     upsample: str = setting(
