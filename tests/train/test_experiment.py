@@ -809,6 +809,10 @@ def test_an_out_whose_datasets_came_from_other_frames_is_refused_without_offerin
     with pytest.raises(InputError, match="holds a dataset made from other frames .* use another OUT") as refused:
         run_comparison(tmp_path / "out", s, b, b)
     assert "--overwrite" not in str(refused.value)
+    assert "were trained on it" not in str(refused.value)  # no run was: OUT holds none
+    (tmp_path / "out" / "runs" / "raw-seed0").mkdir(parents=True)
+    with pytest.raises(InputError, match="and the runs in .* were trained on it; use another OUT"):
+        run_comparison(tmp_path / "out", s, b, b)
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "out" / "data").glob("*/manifest.json")} == stamps
     result = CliRunner().invoke(main, ["experiment", str(tmp_path / "out"), "--frames", str(b), "--eval", str(b)])
     assert result.exit_code == 2 and "use another OUT" in result.output and "--overwrite" not in result.output

@@ -290,11 +290,13 @@ def prepare_data(
             manifest = preprocess(frames, paths[name], _preprocess_config(s, rectify), intrinsics=intrinsics)
         except OutputMismatchError as exc:  # refused before it touched the dataset
             # preprocess offers its --overwrite, which the experiment has not: OUT's runs were trained on it
+            runs = out / "runs"
+            trained = f", and the runs in {runs} were trained on it" if runs.is_dir() and any(runs.iterdir()) else ""
             raise InputError(
                 f"{paths[name]} holds a dataset made from other frames or settings (--frames, their files, "
                 f"--intrinsics, --every, --k, --width / --height, or another weakrect version) than this "
-                f"experiment's, and the runs in {out / 'runs'} were trained on it; use another OUT for this "
-                f"experiment (or delete {out} to start it again there)"
+                f"experiment's{trained}; use another OUT for this experiment (or delete {out} to start it "
+                "again there)"
             ) from exc
         if manifest["num_pairs"] == 0:
             totals = manifest["totals"]
