@@ -63,13 +63,17 @@ def resize(images: Sequence[np.ndarray], K: np.ndarray, width: int, height: int)
     return out, scale_intrinsics(K, width / w, height / h)
 
 
+#: M = diag(-1, 1, 1), the mirror x -> -x of every camera that a horizontal flip is (``flip_horizontal``).
+MIRROR = np.diag([-1.0, 1.0, 1.0])
+
+
 def flip_horizontal(images: Sequence[np.ndarray], K: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
     """Mirror the images left-right. The result is the image of the mirrored scene (x -> -x in every
     camera) through ``K' = F @ K @ diag(-1, 1, 1)``, F mapping u to ``w - 1 - u``: cx' = w - 1 - cx and
     the skew changes sign. Relative poses mirror as ``M R M``, ``M t`` (M = diag(-1, 1, 1))."""
     w = images[0].shape[1]
     F_ = np.array([[-1.0, 0.0, w - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    return [np.ascontiguousarray(im[:, ::-1]) for im in images], F_ @ K @ np.diag([-1.0, 1.0, 1.0])
+    return [np.ascontiguousarray(im[:, ::-1]) for im in images], F_ @ K @ MIRROR
 
 
 def scale_and_crop(
@@ -139,8 +143,7 @@ class Augmentation:
         if flip:
             images, K = flip_horizontal(images, K)
             if R is not None:
-                M = np.diag([-1.0, 1.0, 1.0])
-                R = M @ R @ M
+                R = MIRROR @ R @ MIRROR
         if self.max_scale > 1.0:
             images, K = scale_and_crop(images, K, scale, x0, y0)
         if any(amounts):
