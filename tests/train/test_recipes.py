@@ -183,3 +183,113 @@ def test_the_decoders_upsampling_is_a_setting_its_checkpoint_keeps(tmp_path):
         torch.save({**ckpt, "weights": model.state_dict()}, tmp_path / f"{mode}.pt")
         depths.append(DepthPredictor(tmp_path / f"{mode}.pt")(rgb))
     assert np.abs(depths[0] - depths[1]).max() > 1e-4
+
+
+class _Server:
+    """A local HTTP server in a thread, serving ``body`` at every path; ``announce`` overrides the
+    Content-Length it sends (a transfer cut short), ``stall`` makes it accept and never answer."""
+
+    def __init__(self, body=b"", announce=None, stall=False):
+        import http.server
+        import socket
+        import threading
+
+        if stall:
+            self._sock = socket.socket()
+            self._sock.bind(("127.0.0.1", 0))
+            self._sock.listen(1)
+            self.port, self._server = self._sock.getsockname()[1], None
+            return
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_GET(self):
+                self.send_response(200)
+                self.send_header("Content-Length", str(announce if announce is not None else len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+            def log_message(self, *args):
+                pass
+
+        self._server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.port = self._server.server_address[1]
+        threading.Thread(target=self._server.serve_forever, daemon=True).start()
+
+    def url(self, name="resnet18-00000000.pth"):
+        return f"http://127.0.0.1:{self.port}/{name}"
+
+    def close(self):
+        if self._server is not None:
+            self._server.shutdown()
+            self._server.server_close()
+        else:
+            self._sock.close()
+
+
+def test_fetch_creates_the_folder_checks_the_hash_and_never_leaves_a_partial_file(tmp_path):
+    import hashlib
+
+    from weakrect.errors import WeakrectError
+
+    body = bytes(range(256)) * 12_000  # 3 MB, several read chunks
+    digest = hashlib.sha256(body).hexdigest()
+    server = _Server(body)
+    try:
+        good = tmp_path / "hub" / "checkpoints" / "w.pth"  # neither folder exists yet
+        pretrained.fetch_file(server.url(), good, digest[:8])
+        assert good.read_bytes() == body
+        bad = tmp_path / "other" / "w.pth"
+        with pytest.raises(WeakrectError, match="SHA-256"):
+            pretrained.fetch_file(server.url(), bad, "0" * 8 if not digest.startswith("0" * 8) else "1" * 8)
+        assert list(bad.parent.iterdir()) == []
+    finally:
+        server.close()
+    cut = _Server(body[:1000], announce=len(body))  # the connection closes before the announced length
+    try:
+        with pytest.raises(WeakrectError, match="fetching"):
+            pretrained.fetch_file(cut.url(), tmp_path / "cut" / "w.pth")
+        assert list((tmp_path / "cut").iterdir()) == []
+    finally:
+        cut.close()
+
+
+def test_fetch_from_a_server_that_never_answers_fails_within_its_timeout(tmp_path):
+    from weakrect.errors import WeakrectError
+
+    server = _Server(stall=True)
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(WeakrectError, match="timed out"):
+            pretrained.fetch_file(server.url(), tmp_path / "w.pth", timeout=0.5)
+    finally:
+        server.close()
+    assert time.monotonic() - t0 < 5
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_imagenet_weights_are_fetched_into_a_fresh_hub_cache(tmp_path, monkeypatch):
+    """Online with no hub cache yet (a fresh machine has no $TORCH_HOME/hub/checkpoints): the weights
+    are fetched into it, hash-checked, and loaded; the next call reads the cache without fetching."""
+    import hashlib
+    import io
+
+    from weakrect.train.resnet import ResNet18Encoder
+
+    state = {k: torch.full_like(v, 0.25) for k, v in ResNet18Encoder().state_dict().items()}
+    state["fc.weight"] = torch.zeros(1000, 512)
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    body = buffer.getvalue()
+    prefix = hashlib.sha256(body).hexdigest()[:8]
+    server = _Server(body)
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    monkeypatch.setattr(pretrained, "IMAGENET_URL", server.url(f"resnet18-{prefix}.pth"))
+    monkeypatch.setattr(pretrained, "IMAGENET_SHA256_PREFIX", prefix)
+    try:
+        weights, what = pretrained.encoder_weights("auto")
+    finally:
+        server.close()
+    assert what.startswith("imagenet") and torch.equal(weights["layer4.1.bn2.weight"], state["layer4.1.bn2.weight"])
+    assert pretrained.imagenet_cache_path().read_bytes() == body
+    weights, what = pretrained.encoder_weights("imagenet")  # the server is gone: read from the cache
+    assert torch.equal(weights["conv1.weight"], state["conv1.weight"])

@@ -8,20 +8,26 @@ pretrain their encoders) falls back to random initialisation instead, and says s
 
 from __future__ import annotations
 
+import hashlib
+import http.client
 import logging
+import os
 import socket
+import urllib.request
 from pathlib import Path
 from urllib.parse import urlparse
 
 import torch
 
-from ..errors import InputError
+from ..errors import InputError, WeakrectError
 from .resnet import load_torchvision_state
 
 log = logging.getLogger("weakrect")
 
 IMAGENET_URL = "https://download.pytorch.org/models/resnet18-f37072fd.pth"  # torchvision's IMAGENET1K_V1
+IMAGENET_SHA256_PREFIX = "f37072fd"  # torchvision's names carry the first 8 hex digits of the file's SHA-256
 CONNECT_TIMEOUT_S = 5.0
+READ_TIMEOUT_S = 30.0  # a transfer that stalls this long fails instead of hanging
 CHOICES = ("auto", "imagenet", "none")
 
 
@@ -32,16 +38,50 @@ def imagenet_cache_path() -> Path:
 
 def _reachable(url: str, timeout: float) -> str | None:
     """None when ``url``'s host accepts a connection within ``timeout``, else why not."""
-    host = urlparse(url).hostname or ""
+    parts = urlparse(url)
+    host = parts.hostname or ""
     try:
-        with socket.create_connection((host, 443), timeout=timeout):
+        with socket.create_connection((host, parts.port or (80 if parts.scheme == "http" else 443)), timeout=timeout):
             return None
     except OSError as exc:
         return f"{host} cannot be reached ({exc})"
 
 
+def fetch_file(url: str, path: Path, sha256_prefix: str | None = None, timeout: float = READ_TIMEOUT_S) -> None:
+    """Download ``url`` to ``path``, creating its folder: into a ``.partial`` file beside it, checked
+    (the length the server announced, the SHA-256's leading hex digits when given), then renamed, so
+    an interrupted or corrupt transfer never leaves a file at ``path``. A connection or read that
+    stalls for ``timeout`` seconds fails. Raises WeakrectError (exit code 1) on any failure."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
+    digest, received = hashlib.sha256(), 0
+    request = urllib.request.Request(url, headers={"User-Agent": "weakrect"})
+    try:
+        with urllib.request.urlopen(request, timeout=timeout) as response, open(partial, "wb") as out:
+            announced = response.headers.get("Content-Length")
+            size = f"{int(announced) / 1e6:.1f} MB" if announced and announced.isdigit() else "size unknown"
+            log.info("fetching %s (%s) into %s", url, size, path)
+            while chunk := response.read(1 << 20):
+                out.write(chunk)
+                digest.update(chunk)
+                received += len(chunk)
+        if announced and announced.isdigit() and received != int(announced):
+            raise WeakrectError(f"fetching {url}: received {received} bytes of the {announced} announced")
+        if sha256_prefix and not digest.hexdigest().startswith(sha256_prefix):
+            raise WeakrectError(
+                f"fetching {url}: the file's SHA-256 {digest.hexdigest()[:16]}... does not start with {sha256_prefix}"
+            )
+        os.replace(partial, path)
+    except (OSError, ValueError, http.client.HTTPException) as exc:  # URLError and timeouts are OSErrors
+        raise WeakrectError(f"fetching {url} failed: {exc}") from exc
+    finally:
+        partial.unlink(missing_ok=True)
+
+
 def imagenet_state(timeout: float = CONNECT_TIMEOUT_S) -> dict[str, torch.Tensor]:
-    """The ImageNet ResNet-18 state dict, from the hub cache or fetched into it; InputError offline."""
+    """The ImageNet ResNet-18 state dict, from the hub cache or fetched into it (its folder created,
+    the file's hash checked); InputError offline, WeakrectError when the transfer fails."""
     path = imagenet_cache_path()
     if not path.is_file():
         problem = _reachable(IMAGENET_URL, timeout)
@@ -51,9 +91,9 @@ def imagenet_state(timeout: float = CONNECT_TIMEOUT_S) -> dict[str, torch.Tensor
                 f"download {IMAGENET_URL} to that path, or pass --pretrained FILE, or --pretrained none"
             )
         try:
-            torch.hub.download_url_to_file(IMAGENET_URL, str(path), progress=False)
-        except (OSError, RuntimeError) as exc:
-            raise InputError(f"--pretrained imagenet: fetching {IMAGENET_URL} failed: {exc}") from exc
+            fetch_file(IMAGENET_URL, path, IMAGENET_SHA256_PREFIX)
+        except WeakrectError as exc:
+            raise WeakrectError(f"--pretrained imagenet: {exc}") from exc
     return load_torchvision_state(path)
 
 
@@ -66,7 +106,7 @@ def encoder_weights(choice: str | None) -> tuple[dict[str, torch.Tensor] | None,
     if choice in (None, "auto"):
         try:
             return imagenet_state(), f"imagenet ({imagenet_cache_path()})"
-        except InputError as exc:
+        except WeakrectError as exc:  # offline, or the transfer failed
             log.warning("training from random initialisation: %s", exc)
             return None, "none (ImageNet weights unavailable)"
     if choice == "imagenet":
