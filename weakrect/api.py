@@ -88,8 +88,8 @@ def estimate_relative_pose(
     **settings: Any,
 ) -> RelativePose | None:
     """Relative pose of two views of one camera from pixel correspondences, as ``weakrect
-    preprocess`` estimates each pair's: five-point LO-RANSAC (OpenCV's USAC, or pycolmap's with
-    ``ransac="colmap"``) on the Sampson error, then Levenberg-Marquardt refinement on the inliers and
+    preprocess`` estimates each pair's: five-point LO-RANSAC (pycolmap's, the default, or OpenCV's USAC
+    with ``ransac="opencv"``) on the Sampson error, then Levenberg-Marquardt refinement on the inliers and
     again on the tight matches.
 
     Args:
