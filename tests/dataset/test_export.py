@@ -11,7 +11,7 @@ from weakrect.cli.dataset import export_command
 from weakrect.dataset import manifest as manifest_io
 from weakrect.dataset import shards
 from weakrect.dataset.export import export, folder_name
-from weakrect.errors import ConfigError, InputError
+from weakrect.errors import ConfigError, InputError, WeakrectError
 
 SEQUENCES = {"kitchen/seq-01": 4, "kitchen/seq-02": 3, "office seq": 5}
 
@@ -200,6 +200,7 @@ def test_export_never_touches_a_folder_of_the_users_beside_directory(dataset, tm
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr("weakrect.dataset.export.np.savetxt", fail)
-    with pytest.raises(OSError):
+    with pytest.raises(WeakrectError, match=r"cannot write .*No space left on device; \d+ MiB free") as failed:
         export(src, tmp_path / "out2")
+    assert failed.value.exit_code == 1  # a failure during work, not bad input (it was exit 2, with no reason)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "out.partial"]

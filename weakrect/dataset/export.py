@@ -35,7 +35,7 @@ import numpy as np
 
 from .._version import __version__
 from ..config import fingerprint
-from ..errors import ConfigError, InputError
+from ..errors import ConfigError, InputError, WeakrectError
 from ..io import atomic
 from ..io.frames import safe_stem
 from . import shards
@@ -92,11 +92,16 @@ def export_sc_depth(
             n = counts.get(seq, 0)
             counts[seq] = n + 1
             stem = tmp / folders[seq] / f"{n:0{width}d}"
-            for k in (0, 1):
-                bgr = cv2.cvtColor(np.ascontiguousarray(pair[f"image{k}"]), cv2.COLOR_RGB2BGR)
-                if not cv2.imwrite(f"{stem}_{k}.jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]):
-                    raise InputError(f"cannot write {stem}_{k}.jpg")
-            np.savetxt(f"{stem}_cam.txt", np.asarray(pair["K"], dtype=np.float64).reshape(3, 3), fmt="%.8f")
+            try:  # cv2.imwrite says only False, on a full disk too: encode here, write with Python's file I/O
+                for k in (0, 1):
+                    bgr = cv2.cvtColor(np.ascontiguousarray(pair[f"image{k}"]), cv2.COLOR_RGB2BGR)
+                    ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+                    if not ok:
+                        raise WeakrectError(f"cannot encode {stem}_{k}.jpg as JPEG")
+                    Path(f"{stem}_{k}.jpg").write_bytes(jpeg.tobytes())
+                np.savetxt(f"{stem}_cam.txt", np.asarray(pair["K"], dtype=np.float64).reshape(3, 3), fmt="%.8f")
+            except OSError as exc:
+                raise WeakrectError(f"cannot write {stem}_*: {atomic.why(exc, stem)}") from exc
             if progress is not None:
                 progress(sum(counts.values()), total)
         if not folders:

@@ -31,7 +31,7 @@ import h5py
 import numpy as np
 
 from ..config import setting
-from ..errors import DatasetError
+from ..errors import DatasetError, WeakrectError
 from ..io import atomic
 
 FORMAT = "weakrect-pairs"
@@ -103,12 +103,25 @@ def write_shard(
     """Write ``pairs`` to ``path`` atomically: a crash never leaves a file named like a shard.
 
     ``attrs`` (JSON-ready) is stored as the root attribute ``unit`` so a resumed run can reuse the
-    unit's statistics without recomputing it. ``compression`` is a key of COMPRESSION.
+    unit's statistics without recomputing it. ``compression`` is a key of COMPRESSION. The file is
+    built in memory (a unit's shard is a few MB) and then written in one piece, so a full disk is
+    an ``OSError`` of that write, turned into a WeakrectError naming the file and the space left;
+    HDF5 writing to a full disk itself crashed the process (a segmentation fault while flushing).
     """
-    filter_, level = COMPRESSION[compression]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic.atomic_path(path) as tmp, h5py.File(tmp, "w", libver=LIBVER) as f:
+    image = _shard_image(pairs, attrs, compression, path.name)
+    try:
+        with atomic.atomic_path(path) as tmp:
+            tmp.write_bytes(image)
+    except OSError as exc:
+        raise WeakrectError(f"cannot write {path} ({len(image) / 2**20:.1f} MiB): {atomic.why(exc, path)}") from exc
+
+
+def _shard_image(pairs: list[PairRecord], attrs: dict[str, Any], compression: str, name: str) -> bytes:
+    """A shard's file content, written by HDF5 into memory."""
+    filter_, level = COMPRESSION[compression]
+    with h5py.File(name, "w", libver=LIBVER, driver="core", backing_store=False) as f:
         f.attrs["format"] = FORMAT
         f.attrs["version"] = VERSION
         f.attrs["unit"] = json.dumps(attrs, sort_keys=True)
@@ -130,6 +143,8 @@ def write_shard(
             g.attrs["num_inliers"] = int(p.num_inliers)
             for key, value in p.attrs.items():
                 g.attrs[key] = value
+        f.flush()
+        return f.id.get_file_image()
 
 
 def read_unit_attrs(path: str | os.PathLike) -> dict[str, Any]:

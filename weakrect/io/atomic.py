@@ -24,6 +24,16 @@ def partial_path(path: str | os.PathLike) -> Path:
     return path.with_name(path.name + PARTIAL_SUFFIX)
 
 
+def why(exc: BaseException, path: str | os.PathLike) -> str:
+    """Why writing ``path`` failed, for a message: the error's own reason (its ``strerror``, or its
+    first line) and the space left on the disk that holds ``path``."""
+    reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc).splitlines()[0]
+    try:
+        return f"{reason}; {shutil.disk_usage(Path(path).parent).free / 2**20:.0f} MiB free on its disk"
+    except OSError:
+        return reason
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, unique: bool = False, durable: bool = True) -> Iterator[Path]:
     """Yield a temporary path to write ``path``'s content to; on success it is renamed to ``path``, on

@@ -10,6 +10,24 @@ from ..errors import ConfigError, WeakrectError
 from .worker import run_task
 
 
+def worker_death(exc: BaseException) -> str:
+    """What killed a worker, from the exit codes loky's TerminatedWorkerError names: SIGKILL is most
+    often the system's out-of-memory killer; SIGSEGV or SIGABRT a crash in a native library."""
+    text = str(exc)
+    if "SIGKILL" in text:
+        return (
+            f"a worker process was killed ({type(exc).__name__}, SIGKILL): most often by the system for want of "
+            f"memory; with fewer --jobs each worker has more"
+        )
+    for signal_name in ("SIGSEGV", "SIGABRT", "SIGBUS"):
+        if signal_name in text:
+            return (
+                f"a worker process crashed ({type(exc).__name__}, {signal_name}) in a native library; its stack is "
+                f"printed above. Check the disk OUTPUT is on for space, or run with --jobs 1 to see the failure"
+            )
+    return f"a worker process died ({type(exc).__name__}): killed from outside, or for want of memory"
+
+
 def run_tasks(
     tasks: Iterable[Any], count: int, jobs: int, backend: str, scheduler: str | None
 ) -> Iterator[dict[str, Any]]:
@@ -43,9 +61,7 @@ def run_tasks(
         parallel = joblib.Parallel(n_jobs=jobs, return_as="generator_unordered", pre_dispatch="2*n_jobs")
         try:
             yield from parallel(joblib.delayed(run_task)(t) for t in tasks)
-        except BrokenProcessPool as exc:  # loky's TerminatedWorkerError: a worker killed from outside
+        except BrokenProcessPool as exc:  # loky's TerminatedWorkerError: a worker killed, or crashed
             raise WeakrectError(
-                f"a worker process died ({type(exc).__name__}): killed from outside, often by the system for "
-                f"want of memory; with fewer --jobs each worker has more. Finished units are kept; run the same "
-                f"command again to resume"
+                f"{worker_death(exc)}. Finished units are kept; run the same command again to resume"
             ) from exc

@@ -25,7 +25,6 @@ import json
 import logging
 import math
 import os
-import shutil
 import signal
 import time
 from collections.abc import Callable
@@ -325,12 +324,7 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
         with atomic.atomic_path(path) as tmp:
             torch.save(obj, tmp)
     except (OSError, RuntimeError) as exc:
-        try:
-            free = f"; {shutil.disk_usage(path.parent).free / 2**20:.0f} MiB free on its disk"
-        except OSError:
-            free = ""
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc).splitlines()[0]
-        raise WeakrectError(f"cannot write {path}: {reason}{free}") from exc
+        raise WeakrectError(f"cannot write {path}: {atomic.why(exc, path)}") from exc
 
 
 @torch.no_grad()
