@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import pairs_of
 
 from weakrect import stats
 from weakrect.cli import main
@@ -151,6 +152,24 @@ def test_7scenes_dataset_without_gt_uses_matches(dataset_7s):
     assert s["num_pairs"] == 3 and s["translation_m_mean"] is None
     assert all(p["num_points"] >= 20 for p in s["pairs"])
     assert s["rotation_deg_mean"] < 5.0
+
+
+def test_a_pose_from_a_dozen_inliers_never_rules_a_datasets_means(seven_scenes, tmp_path):
+    """The `7scenes` preset's dataset of the excerpt (110 pairs, stored at 320x256): one pair's
+    re-estimated pose came from 11 inliers, 133 deg off, its depth parallax 6e14 px, and the table's
+    mean parallax read 5.6e12 px. A pose on fewer than MIN_POSE_INLIERS inliers is now skipped and
+    counted; the rest measure as before (the ground truth leaves 0.64 deg on these pairs)."""
+    from weakrect.preprocess import preprocess
+    from weakrect.stats.pairs import MIN_POSE_INLIERS
+
+    out = tmp_path / "ds"
+    preprocess(seven_scenes, out, preset="7scenes")
+    s = stats.compute_stats(out)
+    assert s["num_pairs"] + s["num_skipped"] == len(pairs_of(out)) and s["num_pairs"] >= 100
+    assert set(s["skipped"]) <= {"unmatched"} and s["num_skipped"] <= 5
+    assert all(p["num_points"] >= MIN_POSE_INLIERS for p in s["pairs"])
+    assert max(p["rotation_deg"] for p in s["pairs"]) < 5 and s["rotation_deg_mean"] < 1.0
+    assert max(p["depth_parallax_px"] for p in s["pairs"]) < 50 and s["depth_parallax_px_mean"] < 15
 
 
 def test_the_command_says_a_datasets_reestimated_rotation_is_only_an_estimate(dataset_7s, tmp_path):

@@ -179,10 +179,14 @@ def test_raw_matches_take_the_lens_distortion(distorted, small_synthetic, tmp_pa
     assert truth["source"] == "raw_gt" and plain["source"] == fixed["source"] == "matches"
 
     def rot(result):
-        return np.array([p["rotation_deg"] for p in result["pairs"]])
+        return {(p["frame0"], p["frame1"]): p["rotation_deg"] for p in result["pairs"]}
 
-    assert len(rot(fixed)) == len(rot(truth)) >= 4
-    fixed_error, plain_error = np.abs(rot(fixed) - rot(truth)), np.abs(rot(plain) - rot(truth))
+    truth_r, fixed_r, plain_r = rot(truth), rot(fixed), rot(plain)
+    assert fixed_r.keys() == truth_r.keys() and len(truth_r) >= 4
+    # the wrong camera model leaves a pose on fewer than MIN_POSE_INLIERS inliers (skipped) on one pair
+    assert plain_r.keys() <= truth_r.keys() and len(plain_r) >= len(truth_r) - 1
+    fixed_error = np.array([abs(fixed_r[k] - truth_r[k]) for k in truth_r])
+    plain_error = np.array([abs(plain_r[k] - truth_r[k]) for k in plain_r])
     # measured: 0.005-0.022 deg on four pairs and 0.52 on the first (its matches on the small, blurred
     # corners), against 0.6-1.7 deg for every pair without --distortion with pycolmap's RANSAC; with
     # OpenCV's (the default since) the undistorted model's errors are the same and the distorted one

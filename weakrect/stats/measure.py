@@ -70,7 +70,7 @@ from ..preprocess.output import RUN_FILE, STATE_DIR, WORK_DIR
 from ..preprocess.pose import PoseConfig, estimate_pose
 from ..preprocess.rectify import undistort_points
 from ..preprocess.sampling import key_frame_indices, pair_seed
-from .pairs import SKIP_REASONS, PairStats, SkippedPair, pair_stats
+from .pairs import MIN_POSE_INLIERS, SKIP_REASONS, PairStats, SkippedPair, pair_stats
 from .summary import histogram, summarise
 
 SOURCES = ("raw_gt", "dataset_gt", "matches")
@@ -354,7 +354,8 @@ def _match_one(
 ) -> PairStats | None:
     """Matched inliers' flows of one pair, in the images' pixels, or in source pixels when the images
     are stored ones made from frames with intrinsics ``K_source``; ``distortion`` (OpenCV's k1, k2, p1,
-    p2[, k3]) is removed from the matched points first, as ``preprocess --distortion`` removes it."""
+    p2[, k3]) is removed from the matched points first, as ``preprocess --distortion`` removes it.
+    None when there is no pose, or one on fewer than ``MIN_POSE_INLIERS`` inliers."""
     g0, g1 = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (img0, img1))
     a, b = extract_features(g0, mcfg), extract_features(g1, mcfg)
     m = match_pair(a, b, mcfg)
@@ -364,7 +365,7 @@ def _match_one(
     if distortion is not None:
         p0, p1 = undistort_points(p0, K, distortion), undistort_points(p1, K, distortion)
     pose = estimate_pose(p0, p1, K, (g0.shape[1], g0.shape[0]), pcfg, seed=seed)
-    if pose is None or pose.num_inliers == 0:
+    if pose is None or pose.num_inliers < MIN_POSE_INLIERS:
         return None
     inl = pose.inlier_mask
     rot, trans = rotation_flow_split(p0[inl], p1[inl], K, pose.R)

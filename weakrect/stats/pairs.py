@@ -27,13 +27,19 @@ class PairStats:
         return dict(self.__dict__)
 
 
+# The fewest inliers a pose is measured from when it is re-estimated from matches (COLMAP's two-view
+# geometry's default min_num_inliers): a five-point pose from a dozen points can be anything (133 deg
+# on one stored 7-Scenes pair, 11 inliers, its depth parallax 6e14 px), and one such pair ruled a
+# whole table's means.
+MIN_POSE_INLIERS = 15
+
 # Why a pair was not measured (stats.json's ``skipped``), and what each reason means
 SKIP_REASONS = {
     "no_pose": "a frame has no ground-truth pose (TUM: none within 20 ms of it; 7-Scenes: pose file missing or inf)",
     "no_depth": "the first frame has no depth map",
     "not_in_ground_truth": "a frame is not among the ground truth's frames",
     "no_valid_depth": "no pixel with valid depth (for a dataset: inside the stored image)",
-    "unmatched": "too few matches, or no pose from them",
+    "unmatched": f"too few matches, no pose from them, or a pose on fewer than {MIN_POSE_INLIERS} inliers",
     "unreadable": "a frame could not be read",
 }
 
