@@ -141,6 +141,9 @@ def test_distorted_points_are_undistorted_first():
     pose = weakrect.estimate_relative_pose(d0, d1, K_SYN, distortion=dist)
     assert rotation_angle_deg(pose.R @ s["R"].T) < 0.01 and _angle_deg(pose.t, s["t"]) < 0.05
     assert pose.inlier_mask.shape == (300,) and pose.num_inliers >= 295
+    # the CLI's string form ("k1,k2,p1,p2,k3") gives the same pose
+    as_text = weakrect.estimate_relative_pose(d0, d1, K_SYN, distortion=",".join(map(str, dist)))
+    assert np.array_equal(as_text.R, pose.R) and np.array_equal(as_text.inlier_mask, pose.inlier_mask)
     # ignoring the distortion is visibly worse
     wrong = weakrect.estimate_relative_pose(d0, d1, K_SYN)
     assert wrong is None or rotation_angle_deg(wrong.R @ s["R"].T) > 0.05 or wrong.num_inliers < 280
@@ -179,6 +182,9 @@ def test_bad_input_is_an_input_error_and_too_few_points_none():
         weakrect.estimate_relative_pose(p0, p1, K_SYN[:2])
     with pytest.raises(InputError, match="distortion"):
         weakrect.estimate_relative_pose(p0, p1, K_SYN, distortion=[0.1, 0.2, 0.3])
+    for odd in ("0.1,zero,0,0", {"k1": 0.1}, [[0.1, 0.2], [0.3]]):  # typed errors, never numpy's ValueError
+        with pytest.raises(InputError, match="distortion"):
+            weakrect.estimate_relative_pose(p0, p1, K_SYN, distortion=odd)
     assert weakrect.estimate_relative_pose(p0[:4], p1[:4], K_SYN) is None
 
 

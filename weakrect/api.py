@@ -70,7 +70,14 @@ def _points(value: Any, name: str) -> np.ndarray:
 def _distortion(value: Any) -> np.ndarray | None:
     if value is None:
         return None
-    coeffs = np.asarray(value, dtype=np.float64).reshape(-1)
+    if isinstance(value, str):  # the CLI's "k1,k2,p1,p2[,k3]"
+        from .io.intrinsics import parse_distortion_option
+
+        return parse_distortion_option(value)
+    try:
+        coeffs = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"distortion must be OpenCV's coefficients as numbers, got {value!r}") from exc
     if coeffs.size not in (4, 5, 8, 12, 14) or not np.all(np.isfinite(coeffs)):
         raise InputError("distortion must be 4, 5, 8, 12 or 14 finite OpenCV coefficients")
     return coeffs
@@ -100,9 +107,9 @@ def estimate_relative_pose(
             cy], [0, 0, 1]]``).
         image_size: (width, height) in pixels. It only describes the camera to COLMAP
             (``ransac="colmap"``) and does not change the estimate; default ``(2 cx + 1, 2 cy + 1)``.
-        distortion: OpenCV distortion coefficients (k1, k2, p1, p2[, k3, ...]) of the points;
-            they are undistorted first, as the pipeline does. ``inlier_mask`` still indexes
-            the input points.
+        distortion: OpenCV distortion coefficients (k1, k2, p1, p2[, k3, ...]) of the points, or
+            the CLI's string ``"k1,k2,p1,p2[,k3]"``; they are undistorted first, as the pipeline
+            does. ``inlier_mask`` still indexes the input points.
         config: a ``weakrect.preprocess.pose.PoseConfig`` (default: the pipeline's defaults).
         seed: mixed with ``config.seed`` into the RANSAC seed; a call is deterministic.
         **settings: PoseConfig fields overriding ``config``, e.g. ``max_error_px=0.5``,
@@ -200,7 +207,7 @@ def rectify_pair(
         image0, image1: (H, W, 3) uint8 RGB frames of one camera, the same size (as decoded from
             disk: weakrect decodes frames in the sensor's orientation, ignoring EXIF rotation).
         K: (3, 3) pinhole intrinsics of the frames, in pixels.
-        distortion: OpenCV distortion coefficients of the frames, or None.
+        distortion: OpenCV distortion coefficients of the frames (or the CLI's "k1,k2,p1,p2[,k3]"), or None.
         config: a ``weakrect.preprocess.PreprocessConfig`` (default: the pipeline's defaults;
             ``PreprocessConfig.from_dict`` or ``weakrect.preprocess.resolve_config("nyu")`` build
             one). Settings about a whole sequence (sampling, ``pose.rotations = "graph"``,

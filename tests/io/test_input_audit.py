@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import shutil
 
 import cv2
@@ -199,3 +200,66 @@ def test_an_overwrite_stopped_half_way_is_cleared_by_the_next_run(small_syntheti
         shard.unlink()
     preprocess(small_synthetic["dir"], out, PreprocessConfig.from_dict(FAST))
     assert pairs_of(out) == expected
+
+
+def test_an_intrinsics_file_with_a_byte_order_mark_reads(small_synthetic, tmp_path):
+    """Windows' Notepad starts a UTF-8 text file with a byte-order mark: the intrinsics file was
+    refused ("could not convert string to float: '\\ufeff290'")."""
+    seq = _frames_only(small_synthetic["dir"], tmp_path / "room")
+    text = (seq / "camera-intrinsics.txt").read_text()
+    (seq / "camera-intrinsics.txt").write_text(text.replace("\n", "\r\n"), encoding="utf-8-sig")
+    (found,) = sequences.discover_sequences(seq)
+    np.testing.assert_allclose(found.K, small_synthetic["K"], rtol=1e-6)
+    (seq / "camera-intrinsics.txt").write_bytes(b"\xff\xfe\x00garbage")  # not text at all: a typed error
+    with pytest.raises(InputError, match="camera-intrinsics.txt"):
+        sequences.discover_sequences(seq)
+
+
+def test_weakrects_own_output_inside_the_input_is_never_a_sequence(small_synthetic, tmp_path, caplog):
+    """An OUTPUT written inside its INPUT, with a contact sheet in it, and an export beside it: the
+    rerun took the sheet (and the export's JPEGs) for sequences and stopped for want of their
+    intrinsics. Now they are skipped and named in the log, and the rerun finds the same one sequence."""
+    root = tmp_path / "nest"
+    _frames_only(small_synthetic["dir"], root / "seqA")
+    runner = CliRunner()
+    out = root / "ds"
+    first = runner.invoke(main, ["preprocess", str(root), str(out), *FAST_ARGS])
+    assert first.exit_code == 0, first.output
+    assert runner.invoke(main, ["inspect", str(out), "--sheet", str(out / "sheet.png")]).exit_code == 0
+    exported = runner.invoke(main, ["export", str(out), str(root / "exported")])
+    assert exported.exit_code == 0, exported.output
+    assert sorted(p.name for p in (root / "exported").rglob("*.jpg"))  # the export holds frame-like JPEGs
+    with caplog.at_level(logging.INFO, logger="weakrect"):
+        assert [s.name for s in sequences.discover_sequences(root)] == ["seqA"]
+    assert f"skipped {out}: weakrect's own output (its .weakrect-run.json)" in caplog.text
+    assert f"skipped {root / 'exported'}: weakrect's own output (its export.json)" in caplog.text
+    before = pairs_of(out)
+    again = runner.invoke(main, ["preprocess", str(root), str(out), *FAST_ARGS])
+    assert again.exit_code == 0, again.output
+    assert pairs_of(out) == before
+    with pytest.raises(InputError, match="is weakrect's own output"):  # a dataset passed as INPUT
+        sequences.discover_sequences(out)
+
+
+def test_twelve_bit_data_in_16_bit_pngs_is_named_before_any_work(small_synthetic, tmp_path, caplog):
+    """A raw sensor's 12-bit values in 16-bit PNGs decode at most 15 of 255 (16-bit frames read as
+    value / 256): every pair then fell to "too few matches" and the hint blamed the sampling. The
+    plan now says what the frames are; full-range 16-bit frames (and 8-bit ones) pass silently."""
+    from weakrect.preprocess import driver
+
+    twelve = _frames_only(small_synthetic["dir"], tmp_path / "twelve", names=set())
+    full = _frames_only(small_synthetic["dir"], tmp_path / "full", names=set())
+    for f in sorted(small_synthetic["dir"].glob("frame-*.color.png")):
+        image = cv2.imread(str(f)).astype(np.uint16)
+        cv2.imwrite(str(twelve / f.name), image * 16)  # 0..4080
+        cv2.imwrite(str(full / f.name), image * 257)  # 0..65535
+    decoded = frames.read_frame(next(twelve.glob("*.png")))
+    assert decoded.dtype == np.uint8 and decoded.max() <= 15  # what the warning is about
+    with caplog.at_level(logging.WARNING, logger="weakrect"):
+        driver.plan_sequences(sequences.discover_sequences(full), 1)
+        assert "16-bit" not in caplog.text
+        driver.plan_sequences(sequences.discover_sequences(twelve), 1)
+    assert "twelve: its frames are 16-bit PNGs whose values stay below 4096" in caplog.text
+    assert re.search(r"at most \d+ of 255", caplog.text) and re.search(
+        r"\(frame-000000.color.png: at most \d+\)", caplog.text
+    )

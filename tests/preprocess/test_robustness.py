@@ -439,3 +439,110 @@ def test_synth_writes_a_whole_sequence_into_a_new_folder_only(tmp_path, monkeypa
     r = CliRunner().invoke(main, ["synth", str(tmp_path / "cut"), "--frames", "3", "--width", "32", "--height", "24"])
     assert r.exit_code == 130
     assert sorted(p.name for p in tmp_path.iterdir()) == ["seq"]  # nothing of the interrupted one
+
+
+def _records(n=2, h=64, w=80):
+    rng = np.random.default_rng(0)
+    K = np.array([[60.0, 0, w / 2], [0, 60.0, h / 2], [0, 0, 1]])
+    return [
+        shards.PairRecord(
+            image0=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+            image1=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+            K=K,
+            R=np.eye(3),
+            t=np.array([1.0, 0, 0]),
+            R0=np.eye(3),
+            R1=np.eye(3),
+            sequence="seq",
+            frame0=f"{i}.png",
+            frame1=f"{i + 1}.png",
+            num_inliers=50,
+        )
+        for i in range(n)
+    ]
+
+
+def test_a_full_disk_is_one_error_naming_the_shard_and_leaves_no_shard(tmp_path):
+    """The kernel's own ENOSPC (the shard's temporary name linked to /dev/full): HDF5 writing to a
+    full disk crashed the process in its flush (SIGSEGV); the shard is now built in memory and its
+    write fails as an error naming the file and the space left."""
+    from weakrect.errors import WeakrectError
+
+    if not __import__("os").path.exists("/dev/full"):
+        pytest.skip("no /dev/full on this system")
+    path = tmp_path / "shards" / "unit.h5"
+    path.parent.mkdir()
+    (path.parent / (path.name + ".partial")).symlink_to("/dev/full")
+    records = _records()
+    with pytest.raises(WeakrectError, match=r"cannot write .*unit\.h5 .*No space left on device; \d+ MiB free"):
+        shards.write_shard(path, records, {"unit": 0})
+    assert list(path.parent.iterdir()) == []  # neither the shard nor its temporary name
+    shards.write_shard(path, records, {"unit": 0})  # the disk has room again: the same call writes it
+    with h5py.File(path, "r") as f:
+        assert shards.has_checksums(f, "pairs/000001")
+        back = shards.read_pair(f, "pairs/000001")
+    assert np.array_equal(back["image1"], records[1].image1) and back["frame0"] == "1.png"
+
+
+def test_preprocess_on_a_full_disk_exits_1_with_one_line_and_resumes(small_synthetic, reference, tmp_path, monkeypatch):
+    import errno
+    import pathlib
+
+    real = pathlib.Path.write_bytes
+
+    def full(self, data):
+        if self.name.endswith(".h5.partial"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(self))
+        return real(self, data)
+
+    out = tmp_path / "ds"
+    monkeypatch.setattr(pathlib.Path, "write_bytes", full)
+    result = CliRunner().invoke(main, ["preprocess", str(small_synthetic["dir"]), str(out), *FAST_ARGS, "--jobs", "1"])
+    assert result.exit_code == 1, result.output
+    assert "error: cannot write" in result.output and "No space left on device" in result.output
+    assert "Traceback" not in result.output
+    assert not list(out.rglob("*.h5")) and not (out / "manifest.json").exists()
+    monkeypatch.setattr(pathlib.Path, "write_bytes", real)
+    again = CliRunner().invoke(main, ["preprocess", str(small_synthetic["dir"]), str(out), *FAST_ARGS, "--jobs", "1"])
+    assert again.exit_code == 0, again.output
+    assert pairs_of(out) == reference[1]
+
+
+def _end_with(sig):
+    """A task that ends its own (worker) process with ``sig``."""
+    import os
+
+    os.kill(os.getpid(), sig)
+
+
+def test_a_crashed_worker_is_told_apart_from_one_killed_for_memory():
+    """loky names the signal that ended a worker; the message used to blame memory for any death
+    (a worker's segmentation fault on a full disk too)."""
+    import joblib
+
+    from weakrect.preprocess.backends import worker_death
+
+    def ended(sig):
+        try:
+            joblib.Parallel(n_jobs=2)(joblib.delayed(_end_with)(sig) for _ in range(2))
+        except Exception as exc:  # noqa: BLE001 (loky's TerminatedWorkerError)
+            return worker_death(exc)
+        raise AssertionError("the workers survived their signal")
+
+    assert "want of memory" in ended(signal.SIGKILL) and "SIGKILL" in ended(signal.SIGKILL)
+    crashed = ended(signal.SIGSEGV)
+    assert "crashed" in crashed and "SIGSEGV" in crashed and "memory" not in crashed
+
+
+def test_the_contact_sheets_format_follows_its_name(reference, tmp_path):
+    """``--sheet s.jpg`` wrote PNG bytes under a .jpg name; an unknown suffix is now refused."""
+    out, _ = reference
+    runner = CliRunner()
+    for name, magic in (("s.jpg", b"\xff\xd8\xff"), ("s.png", b"\x89PNG"), ("s.JPEG", b"\xff\xd8\xff")):
+        result = runner.invoke(main, ["inspect", str(out), "--sheet", str(tmp_path / name)])
+        assert result.exit_code == 0, result.output
+        assert (tmp_path / name).read_bytes()[: len(magic)] == magic
+        assert cv2.imread(str(tmp_path / name)) is not None
+    refused = runner.invoke(main, ["inspect", str(out), "--sheet", str(tmp_path / "s.gif")])
+    assert refused.exit_code == 2 and "written as .png or .jpg, not .gif" in refused.output
+    assert not (tmp_path / "s.gif").exists()

@@ -144,3 +144,21 @@ def test_a_dataset_without_pairs_is_bad_input_for_every_command(small_synthetic,
     ):
         result = runner.invoke(main, args)
         assert result.exit_code == 2 and "no pairs" in result.output, (args, result.output)
+
+
+def test_the_loader_starts_no_more_workers_than_cores_and_gives_the_same_batches(dataset, recwarn):
+    """``runtime.num_workers`` 4 (the default) on 2 cores started 4 processes, and torch warned about
+    them twice; the loader now takes at most the cores this process may use, and the samples do not
+    depend on how many there are."""
+    import os
+    import warnings
+
+    refs = list_pairs([dataset["dataset"]])
+    ds = PairDataset(refs, shuffle=True, seed=3)
+    cores = len(os.sched_getaffinity(0))
+    loader = make_loader(ds, 4, 0, 12, 64)
+    assert loader.num_workers == min(64, cores)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch's "worker processes ... suggested max" would fail here
+        many = list(loader)
+    _assert_same(many, _batches(ds, 0))

@@ -37,7 +37,7 @@ def check_datasets(datasets: tuple[str, ...]) -> None:
 @click.option(
     "--sheet",
     type=click.Path(path_type=str, dir_okay=False),
-    help="Also draw a contact sheet of sample pairs to this PNG.",
+    help="Also draw a contact sheet of sample pairs to this PNG (or .jpg).",
 )
 @click.option(
     "--pairs", "num_pairs", type=click.IntRange(min=1), default=8, show_default=True, help="Pairs on the contact sheet."

@@ -88,8 +88,16 @@ def _check_pair(f: h5py.File, group: str) -> bool:
     return shards.has_checksums(f, group)
 
 
+SHEET_FORMATS = {"": ".png", ".png": ".png", ".jpg": ".jpg", ".jpeg": ".jpg"}  # a sheet's suffix -> its encoding
+
+
 def contact_sheet(dataset: str | Path, out_png: str | Path, num_pairs: int = 8, seed: int = 0, guides: int = 8) -> int:
-    """Draw sample pairs side by side with horizontal guide lines; returns the number drawn."""
+    """Draw sample pairs side by side with horizontal guide lines; returns the number drawn. The
+    file's format follows its name: ``.png`` (or no suffix: PNG), ``.jpg`` / ``.jpeg``; InputError
+    for any other."""
+    fmt = SHEET_FORMATS.get(Path(out_png).suffix.lower())
+    if fmt is None:
+        raise InputError(f"--sheet {out_png}: a contact sheet is written as .png or .jpg, not {Path(out_png).suffix}")
     refs = list(iter_pair_refs(dataset))
     if not refs:
         raise InputError(f"{dataset} holds no pairs to draw: its preprocess run kept none")
@@ -112,7 +120,7 @@ def contact_sheet(dataset: str | Path, out_png: str | Path, num_pairs: int = 8, 
     rows = [np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0))) for r in rows]
     sheet = np.concatenate(rows, axis=0)
     Path(out_png).parent.mkdir(parents=True, exist_ok=True)
-    ok, png = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    ok, png = cv2.imencode(fmt, cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
     if not ok:
         raise DatasetError(f"cannot encode the contact sheet for {out_png}")
     with atomic.atomic_path(out_png) as tmp:

@@ -142,6 +142,25 @@ def image_size_from_header(path: Path) -> tuple[int, int] | None:
         return None
 
 
+def dim_high_bit_depth(path: Path) -> int | None:
+    """The largest value of a 16-bit PNG frame whose values all lie below 4096 (12-bit or less data in a
+    16-bit file: a raw sensor's, a converter's), else None. :func:`read_frame` reads 16-bit frames as
+    8-bit (value / 256, OpenCV's), so such frames decode nearly black (at most 15 of 255) and match
+    poorly; the caller warns."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(25)
+    except OSError:
+        return None
+    if len(head) < 25 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR" or head[24] != 16:
+        return None
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None or image.dtype != np.uint16:
+        return None
+    top = int(image.max())
+    return top if top < 4096 else None
+
+
 def read_frame(path: Path) -> np.ndarray | None:
     """Decode a frame as uint8 RGB (H, W, 3) in the sensor's orientation (EXIF orientation ignored);
     grayscale becomes RGB. None when corrupt or empty."""

@@ -132,8 +132,8 @@ def read_kitti_poses(path: str | os.PathLike) -> np.ndarray:
 
 def _lines(path: str | os.PathLike) -> list[str]:
     try:
-        text = Path(path).read_text()
-    except OSError as exc:
+        text = Path(path).read_text(encoding="utf-8-sig")  # a byte-order mark (Notepad's) is not a number
+    except (OSError, ValueError) as exc:  # ValueError: not text (UnicodeDecodeError)
         raise InputError(f"cannot read {path}: {exc}") from exc
     return [s.strip() for s in text.splitlines() if s.strip() and not s.lstrip().startswith("#")]
 

@@ -50,7 +50,7 @@ def load_intrinsics_file(path: Path) -> np.ndarray:
     column are (0, 0, 0, 1) (ScanNet's ``intrinsic/intrinsic_color.txt``); InputError naming the file
     otherwise."""
     try:
-        values = np.array([float(v) for v in Path(path).read_text().split()], dtype=np.float64)
+        values = np.array([float(v) for v in Path(path).read_text(encoding="utf-8-sig").split()], dtype=np.float64)
     except (OSError, ValueError) as exc:
         raise InputError(f"intrinsics file {path}: cannot read numbers ({exc})") from exc
     if values.size == 16:
@@ -148,8 +148,8 @@ def parse_distortion_option(value: str) -> np.ndarray:
 def read_kitti_calib(path: str | Path, camera: str = "P2") -> np.ndarray:
     """K (3x3) from a KITTI odometry ``calib.txt`` projection matrix line (``P2: ...``)."""
     try:
-        lines = Path(path).read_text().splitlines()
-    except OSError as exc:
+        lines = Path(path).read_text(encoding="utf-8-sig").splitlines()
+    except (OSError, ValueError) as exc:  # ValueError: not text (UnicodeDecodeError)
         raise InputError(f"cannot read {path}: {exc}") from exc
     for line in lines:
         key, _, rest = line.partition(":")

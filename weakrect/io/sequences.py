@@ -8,6 +8,7 @@ root with ``/`` separators, or its own name when the input is itself one sequenc
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from collections.abc import Callable, Iterator
@@ -27,6 +28,7 @@ from .intrinsics import (
     load_intrinsics_file,
     read_kitti_calib,
 )
+from .lock import RUN_FILE, STATE_DIR
 from .video import VIDEO_EXTS, is_video_file
 
 log = logging.getLogger("weakrect")
@@ -121,15 +123,52 @@ def _holds_colour_images(folder: Path) -> Path | None:
     return None
 
 
+# What marks a folder as weakrect's own output, never a sequence even inside an input root: a
+# preprocess OUTPUT from its first moment (its run fingerprint, its lock folder), and the JSON records
+# of the other commands (an export, a training run, a stats folder), which name weakrect.
+OUTPUT_MARKERS = (RUN_FILE, STATE_DIR)
+OUTPUT_RECORDS = {"export.json": "weakrect_version", "config.json": "weakrect_version", "stats.json": "flow_unit"}
+
+
+def weakrect_output(folder: Path) -> str | None:
+    """The file that marks ``folder`` as a weakrect output (a dataset, an export, a training run, a
+    stats folder), or None: such folders are never read as input sequences (a contact sheet or an
+    export's JPEGs would be taken for frames)."""
+    for name in OUTPUT_MARKERS:
+        if (folder / name).exists():
+            return name
+    for name, key in OUTPUT_RECORDS.items():
+        record = folder / name
+        try:
+            if record.is_file() and record.stat().st_size < 1 << 20 and key in json.loads(record.read_text()):
+                return name
+        except (OSError, ValueError, TypeError):
+            continue
+    return None
+
+
 def walk_sequences(root: Path) -> list[tuple[Path, str]]:
     """(path, kind) of every sequence below root, frame folders and video files, sorted (not
     validated: :func:`discover_sequences` validates them). The images of non-colour folders
     (``depth/``, ``mask/``, ``normal/``, ...) are never frames, but a video in one (``normal/clip.mp4``:
     a phone user's folder of clips at normal speed) is a sequence, unless its own name says it is not
-    colour (``depth.mp4``). A skipped folder whose images are colour is named in a warning."""
+    colour (``depth.mp4``). A skipped folder whose images are colour is named in a warning.
+    weakrect's own outputs (:func:`weakrect_output`: an OUTPUT written inside its INPUT, an export, a
+    run) are skipped with everything below them, and named in the log."""
     found: list[tuple[Path, str]] = []
     non_colour: list[Path] = []
-    for here, filenames in walk_folders(root, skipped=non_colour):
+    outputs: dict[Path, str] = {}
+
+    def prune(folder: Path) -> bool:
+        marker = weakrect_output(folder)
+        if marker is not None:
+            outputs[folder] = marker
+        return marker is not None
+
+    for here, filenames in walk_folders(root, prune=prune, skipped=non_colour):
+        if here in outputs:
+            log.info("skipped %s: weakrect's own output (its %s), not an input sequence", here, outputs[here])
+            continue
         if any(is_frame_file(here / f) for f in filenames):
             found.append((here, "frames"))
         found += [(here / f, "video") for f in filenames if is_video_file(here / f)]
@@ -170,6 +209,8 @@ def discover_sequences(
     else:
         found = walk_sequences(root)
         base = root
+    if base is not None and (marker := weakrect_output(root)) is not None:
+        raise InputError(f"input {root} is weakrect's own output (its {marker}), not frames or videos: pass theirs")
     if not found:
         raise InputError(f"no sequences in {root}: no frame images ({', '.join(sorted(FRAME_EXTS))}) or videos found")
     sequences, missing, replaced = [], [], []

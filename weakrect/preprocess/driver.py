@@ -36,12 +36,12 @@ from ..dataset.manifest import load_manifest, write_manifest
 from ..dataset.verify import check_shard
 from ..errors import DatasetError, InputError, WeakrectError
 from ..io import video
-from ..io.frames import image_size_from_header
+from ..io.frames import dim_high_bit_depth, image_size_from_header
 from ..io.intrinsics import OFF_CENTRE, SCALE_K_HINT, off_centre, principal_point_outside
 from ..io.sequences import Sequence, discover_sequences
 from . import graph, output
 from .backends import run_tasks
-from .config import PreprocessConfig
+from .config import PreprocessConfig, resolve_config
 from .features import feature_path
 from .report import build_manifest
 from .sampling import Unit, key_frame_indices, work_units
@@ -107,6 +107,16 @@ def plan_sequences(seqs: list[Sequence], every: int) -> list[SequencePlan]:
                 if got is not None:  # else decoded later; a corrupt frame is skipped with a warning
                     sizes.setdefault(got, []).append(path)
             _refuse_mixed_sizes(seq.name, sizes)
+            if paths and (top := dim_high_bit_depth(paths[0])) is not None:
+                log.warning(
+                    "%s: its frames are 16-bit PNGs whose values stay below 4096 (%s: at most %d), 12-bit or "
+                    "less data; weakrect reads 16-bit frames as 8-bit (value / 256), so they decode nearly "
+                    "black (at most %d of 255) and match poorly: convert them to 8-bit over their own range first",
+                    seq.name,
+                    paths[0].name,
+                    top,
+                    top >> 8,
+                )
             size = next(iter(sizes), None)
             plans.append(SequencePlan(seq, names, paths, len(seq.frames), size))
         else:
@@ -401,12 +411,15 @@ def preprocess(
     """Run the whole pipeline; returns the manifest (also written to OUTPUT/manifest.json).
 
     ``execution`` overrides settings of ``config.execution`` (``jobs=2``, ``backend="dask"``, ...);
-    ``preset`` is only recorded. ``progress(event, **info)`` is called with events ``plan``,
-    ``video``, ``features``, ``poses`` (a unit's two-view results, graph runs), ``graph`` (a
-    sequence averaged), ``unit`` (a shard written) and ``done``. Raises InputError/ConfigError for bad input
+    ``preset`` names the preset ``config`` was resolved from (recorded in the manifest); with no
+    ``config`` the settings are that preset's (``resolve_config(preset)``), else the defaults.
+    ``progress(event, **info)`` is called with events ``plan``, ``video``, ``features``, ``poses`` (a
+    unit's two-view results, graph runs), ``graph`` (a sequence averaged), ``unit`` (a shard
+    written) and ``done``. Raises InputError/ConfigError for bad input
     before anything is written.
     """
-    config = config or PreprocessConfig()
+    if config is None:  # a preset named but not applied would be recorded for settings it never set
+        config = resolve_config(preset) if preset else PreprocessConfig()
     if execution:
         values = to_dict(config)
         values["execution"].update(execution)
@@ -449,8 +462,14 @@ def _run(out, plans, config, fp, intrinsics, distortion, overwrite, progress, pr
     results = list(reused)
     execution_cfg = config.execution
 
+    # no more workers than the run has tasks: a worker beyond them only costs its start (--jobs 64 for
+    # 2 units: 9.5 s against 1 s); one size for every phase, so loky keeps its pool between them
+    jobs, tasks_total = execution_cfg.jobs, sum(w.num_tasks for w in work)
+    if tasks_total < ((os.cpu_count() or 1) if jobs == -1 else jobs):  # -1: one per core
+        jobs = max(tasks_total, 1)
+
     def run(tasks, count: int):
-        yield from run_tasks(tasks, count, execution_cfg.jobs, execution_cfg.backend, execution_cfg.scheduler)
+        yield from run_tasks(tasks, count, jobs, execution_cfg.backend, execution_cfg.scheduler)
 
     warned: set[tuple[str, str]] = set()  # a frame shared by several units is reported once
 

@@ -208,7 +208,7 @@ class RuntimeConfig:
     SECTION: ClassVar[str] = "runtime"
 
     device: str | None = setting(None, "cpu or cuda (default: cuda when available, else cpu).")
-    num_workers: int = setting(4, "Data-loading processes (0: load in the main process).")
+    num_workers: int = setting(4, "Data-loading processes, at most the cores (0: load in the main process).")
     worker_start_method: str | None = setting(
         None, "How data-loading workers start (default: the platform's).", choices=("fork", "spawn", "forkserver")
     )

@@ -346,7 +346,11 @@ def make_loader(
     start_method: str | None = None,
     pin_memory: bool = False,
 ) -> DataLoader:
-    """Batches of stream positions ``start .. stop - 1`` in order (see the module docstring)."""
+    """Batches of stream positions ``start .. stop - 1`` in order (see the module docstring). At most
+    as many loader processes as this process may use cores (``num_workers`` above it only adds
+    processes that wait, and torch's warning about them); the samples are the same for any number."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    num_workers = min(num_workers, cores)
     return DataLoader(
         _Stream(dataset),
         batch_size=batch_size,
