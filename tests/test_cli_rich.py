@@ -233,6 +233,10 @@ def test_jobs_default_to_every_core():
     assert workers_text(ExecutionConfig(jobs=1)) == "in this process"
     assert workers_text(ExecutionConfig(jobs=3)) == "3 workers"
     assert workers_text(ExecutionConfig(backend="sequential", jobs=4)) == "in this process"
+    # a run with fewer tasks than --jobs starts only as many workers as it has tasks, and says so
+    assert workers_text(ExecutionConfig(jobs=4), ran=3) == "3 workers (one per task)"
+    assert workers_text(ExecutionConfig(jobs=4), ran=1) == "in this process (one task)"
+    assert workers_text(ExecutionConfig(jobs=3), ran=3) == "3 workers"
     result = CliRunner().invoke(main, ["preprocess", "in", "out", "--print-config"])
     assert result.exit_code == 0 and "jobs = -1" in result.output
     result = CliRunner().invoke(main, ["preprocess", "in", "out", "--jobs", "0"])

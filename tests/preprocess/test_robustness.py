@@ -546,3 +546,16 @@ def test_the_contact_sheets_format_follows_its_name(reference, tmp_path):
     refused = runner.invoke(main, ["inspect", str(out), "--sheet", str(tmp_path / "s.gif")])
     assert refused.exit_code == 2 and "written as .png or .jpg, not .gif" in refused.output
     assert not (tmp_path / "s.gif").exists()
+
+
+def test_no_more_workers_start_than_the_run_has_tasks(small_synthetic, reference, tmp_path):
+    """``--jobs 64`` on a run of a few tasks started 64 loky workers (9.5 s of start-up for 2 units);
+    the plan now caps the workers at the tasks, says so in its event, and the output is the same."""
+    events = {}
+    one_unit = {**FAST, "sampling": {**FAST["sampling"], "unit_size": 10}, "execution": {"jobs": 64}}
+    config = PreprocessConfig.from_dict(one_unit)
+    preprocess(small_synthetic["dir"], tmp_path / "ds", config, progress=lambda e, **i: events.setdefault(e, i))
+    assert events["plan"]["units"] == 1
+    # the tasks: the unit's two-view task (graph mode) and its warp task, and the feature tasks
+    assert 2 <= events["plan"]["workers"] <= 2 + events["plan"]["feature_frames"]
+    assert sorted(pairs_of(tmp_path / "ds")) == sorted(reference[1])  # the same pairs, in one shard

@@ -102,7 +102,7 @@ def preprocess_command(
         elapsed=time.monotonic() - t0,
         processed=bar.processed,
         reused=bar.reused_pairs,
-        workers=workers_text(config.execution),
+        workers=workers_text(config.execution, bar.workers),
     )
     check_kept(manifest, output)
 
@@ -125,13 +125,19 @@ def check_kept(manifest: dict[str, Any], output: str) -> None:
     )
 
 
-def workers_text(execution: ExecutionConfig) -> str:
-    """Where the units ran, for the summary: ``2 workers (all cores)``, ``in this process``, ..."""
+def workers_text(execution: ExecutionConfig, ran: int | None = None) -> str:
+    """Where the units ran, for the summary: ``2 workers (all cores)``, ``in this process``, ...;
+    ``ran``: the workers the run used (the plan's, fewer than asked when it had fewer tasks)."""
     if execution.backend == "dask":
         return f"on the Dask cluster {execution.scheduler}"
-    jobs = (os.cpu_count() or 1) if execution.jobs == -1 else execution.jobs
-    if execution.backend == "sequential" or jobs == 1:
+    if execution.backend == "sequential":
         return "in this process"
+    asked = (os.cpu_count() or 1) if execution.jobs == -1 else execution.jobs
+    jobs = asked if ran is None else ((os.cpu_count() or 1) if ran == -1 else ran)
+    if jobs == 1:
+        return "in this process" + (" (one task)" if asked > 1 else "")
+    if jobs < asked:
+        return f"{jobs} workers (one per task)"
     return f"{jobs} workers" + (" (all cores)" if execution.jobs == -1 else "")
 
 
@@ -159,6 +165,7 @@ class PreprocessProgress:
         self._pairs: int | None = None
         self._poses: int | None = None
         self.display_total_pairs: int | None = None
+        self.workers: int | None = None  # what the plan says will run the tasks
         self._handlers: dict[str, Callable[[dict[str, Any]], None]] = {
             "video": self._on_video,
             "plan": self._on_plan,
@@ -189,6 +196,7 @@ class PreprocessProgress:
         pairs, self.reused_pairs = int(info.get("pairs", 0)), int(info.get("reused_pairs", 0))
         self.display_total_pairs = pairs
         self.units, self.units_done = int(info.get("units", 0)), int(info.get("reused_units", 0))
+        self.workers = info.get("workers")
         if self.units_done:
             log.info("resuming: %d of %d units already done", self.units_done, self.units)
         if not self.display.is_live:

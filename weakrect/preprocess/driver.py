@@ -443,6 +443,11 @@ def _run(out, plans, config, fp, intrinsics, distortion, overwrite, progress, pr
             _cache_video(plan, config.sampling.every, out, progress)
 
     reused, work, seq_units = _plan_work(out, plans, config, fp)
+    # no more workers than the run has tasks: a worker beyond them only costs its start (--jobs 64 for
+    # 2 units: 9.5 s against 1 s); one size for every phase, so loky keeps its pool between them
+    jobs, tasks_total = config.execution.jobs, sum(w.num_tasks for w in work)
+    if tasks_total < ((os.cpu_count() or 1) if jobs == -1 else jobs):  # -1: one per core
+        jobs = max(tasks_total, 1)
     _keep_finished_graphs(out, plans, {w.plan.sequence.name for w in work})
     in_flight = Counter({w.plan.sequence.name: w.num_tasks for w in work})
     pending_pairs = sum(u.num_pairs for w in work for u in w.units)
@@ -456,17 +461,12 @@ def _run(out, plans, config, fp, intrinsics, distortion, overwrite, progress, pr
         reused_kept=sum(r["kept_pairs"] for r in reused),
         sequences=len(plans),
         feature_frames=sum(len(w.feature_keys) for w in work),
+        workers=jobs,  # what will run the tasks (-1: one per core)
     )
     matcher = _choose_matcher(config, pending_pairs)
 
     results = list(reused)
     execution_cfg = config.execution
-
-    # no more workers than the run has tasks: a worker beyond them only costs its start (--jobs 64 for
-    # 2 units: 9.5 s against 1 s); one size for every phase, so loky keeps its pool between them
-    jobs, tasks_total = execution_cfg.jobs, sum(w.num_tasks for w in work)
-    if tasks_total < ((os.cpu_count() or 1) if jobs == -1 else jobs):  # -1: one per core
-        jobs = max(tasks_total, 1)
 
     def run(tasks, count: int):
         yield from run_tasks(tasks, count, jobs, execution_cfg.backend, execution_cfg.scheduler)
