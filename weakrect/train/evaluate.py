@@ -34,11 +34,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..errors import InputError
+from ..errors import InputError, WeakrectError
 from ..io import atomic
 from ..io.depth import StackedDepth, read_depth
-from ..io.frames import read_frame_strict
-from ..io.groundtruth import colour_depth_frames, frame_stem
+from ..io.frames import frame_names, read_frame_strict
+from ..io.groundtruth import KITTI_IMAGE_DIRS, colour_depth_frames, frame_stem
 from .data import normalize
 from .networks import DISP_ALPHA, DISP_BETA, DispResNet
 from .precision import autocast, resolve_precision
@@ -147,11 +147,27 @@ def find_frames(folder: str | os.PathLike) -> list[Frame]:
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder} is not a folder")
-    frames = [Frame(frame_stem(Path(f).name), folder / f, depth) for f, depth in colour_depth_frames(folder)]
+    found = colour_depth_frames(folder)
+    frames = [Frame(frame_stem(Path(f).name), folder / f, depth) for f, depth in found]
+    colour = next((d for d in ("color", *KITTI_IMAGE_DIRS) if (folder / d).is_dir()), None)
+    if colour is not None and (folder / "depth").is_dir():
+        names = [f"{colour}/{f}" for f in frame_names(folder / colour)]
+    else:  # the 7-Scenes layout (a stacked depth.npy has one map a frame, checked)
+        names = [f for f in frame_names(folder) if (folder / f).is_file()] if colour is None else []
+    without = [n for n in names if n not in {f for f, _ in found}]
+    if frames and without:
+        log.warning(
+            "%d of %d colour frames in %s have no depth map and are not scored (%s%s)",
+            len(without),
+            len(names),
+            folder,
+            ", ".join(without[:3]),
+            ", ..." if len(without) > 3 else "",
+        )
     if not frames:
         raise InputError(
             f"no colour frames with depth in {folder} (7-Scenes *.color.jpg + *.depth.png, color/ + depth/, "
-            f"or color/ + depth.npy)"
+            f"color/ + depth.npy, or KITTI's image_2/ + depth/)"
         )
     return frames
 
@@ -231,17 +247,28 @@ def evaluate(
     predictor = DepthPredictor(run_or_checkpoint, device, precision)
     model_rows, constant_rows, correlations = [], [], []
     measured = in_range = 0  # ground-truth pixels with a depth (inside the crop), and those scored
+    read: list[np.ndarray] = []  # a sample of each frame's depth as read, for a message about its units
+    unscored: list[str] = []  # frames with no ground-truth pixel in range
+    not_finite: list[str] = []  # frames where the network's depth is not finite
+    aspects: set[str] = set()  # what the frames' shapes say (warned once each)
+    train_aspect = predictor.size[0] / predictor.size[1]
     for frame in find_frames(frames)[::stride]:
         rgb = read_frame_strict(frame.color)
         gt = read_depth(frame.depth, depth_scale)
+        _note_aspects(aspects, frame.name, rgb.shape[:2], gt.shape, train_aspect)
         mask = crop_mask(gt.shape, spec.crop)
         has_depth = np.isfinite(gt) & (gt > 0) & (True if mask is None else mask)
         measured += int(has_depth.sum())
         in_range += int((has_depth & (gt > min_depth) & (gt < max_depth)).sum())
+        read.append(gt[has_depth][:: max(1, int(has_depth.sum()) // 1000)])
         # scored at the ground truth's own size (as monodepth2 and SC-Depth do): shrinking a sparse
         # LiDAR map to the image's size would drop most of its points
         pred = predictor(rgb, gt.shape)
+        if not np.isfinite(pred).all():
+            not_finite.append(frame.name)
         model_rows.append(depth_metrics(pred, gt, min_depth, max_depth, mask))
+        if model_rows[-1] is None:
+            unscored.append(frame.name)
         correlations.append(disparity_correlation(pred, gt, min_depth, max_depth, mask))
         constant_rows.append(depth_metrics(np.ones_like(gt), gt, min_depth, max_depth, mask))
     result: dict[str, Any] = dict(mean_metrics(model_rows))
@@ -262,8 +289,38 @@ def evaluate(
         # (min_depth, max_depth) says the depth was read in the wrong units
         gt_in_range=in_range / measured if measured else None,
     )
+    if not_finite:
+        what = "every frame" if len(not_finite) == len(model_rows) else f"{len(not_finite)} of {len(model_rows)} frames"
+        message = (
+            f"the network of {predictor.path} (step {predictor.step}) predicts non-finite depth on {what} "
+            f"({', '.join(not_finite[:3])}{', ...' if len(not_finite) > 3 else ''}): its training diverged"
+        )
+        if len(not_finite) == len(model_rows):
+            raise WeakrectError(message)
+        log.warning("%s; those pixels are not scored", message)
     if result["num_images"] == 0:
-        raise InputError(f"no frame of {frames} has ground-truth depth in ({min_depth}, {max_depth}) m")
+        values = np.concatenate(read) if read else np.empty(0)
+        seen = (
+            f"the depth read has no valid pixel (0, inf, NaN or outside the {protocol} crop)"
+            if values.size == 0
+            else f"the depth read lies in {np.percentile(values, 5):.4g}-{np.percentile(values, 95):.4g} m "
+            f"(5th-95th percentile, median {np.median(values):.4g}) at {depth_scale:g} per metre"
+        )
+        raise InputError(
+            f"no frame of {frames} has ground-truth depth in ({min_depth}, {max_depth}) m: {seen}; the wrong "
+            f"--protocol or --depth-scale? (PNG depth is divided by --depth-scale; .npy depth is read as metres)"
+        )
+    if unscored:
+        log.warning(
+            "scored %d of %d frames: %d have no ground-truth depth in (%g, %g) m (%s%s)",
+            result["num_images"],
+            len(model_rows),
+            len(unscored),
+            min_depth,
+            max_depth,
+            ", ".join(unscored[:3]),
+            ", ..." if len(unscored) > 3 else "",
+        )
     if result["gt_in_range"] is not None and result["gt_in_range"] < GT_IN_RANGE_WARNING:
         log.warning(
             "only %.0f %% of the ground truth's depth pixels lie in (%g, %g) m as read at %g per metre "
@@ -281,6 +338,40 @@ def evaluate(
         out.parent.mkdir(parents=True, exist_ok=True)
         atomic.write_json(out, result)
     return result
+
+
+ASPECT_WARNING = 0.25  # a frame's aspect this far from the network's training aspect is squeezed visibly
+
+
+def _note_aspects(
+    said: set[str], name: str, colour: tuple[int, int], depth: tuple[int, int], train_aspect: float
+) -> None:
+    """Warn (once each) when a frame's aspect differs from the network's training aspect by more than
+    ASPECT_WARNING (its image is resized to the training size, squeezed), or when its depth map's
+    aspect is not its colour frame's (the depth is then compared with the wrong pixels)."""
+    aspect, depth_aspect = colour[1] / colour[0], depth[1] / depth[0]
+    if "train" not in said and abs(aspect / train_aspect - 1) > ASPECT_WARNING:
+        said.add("train")
+        log.warning(
+            "%s is %dx%d (aspect %.2f) but the network was trained at aspect %.2f: each frame is resized to "
+            "the training size, squeezed; train at this aspect (--width/--height) to score it fairly",
+            name,
+            colour[1],
+            colour[0],
+            aspect,
+            train_aspect,
+        )
+    if "depth" not in said and abs(depth_aspect / aspect - 1) > 0.02:
+        said.add("depth")
+        log.warning(
+            "%s: its depth map is %dx%d and its colour frame %dx%d, another aspect: the depth is compared with "
+            "the prediction resized to the depth's size, so pixels do not correspond; check the layout",
+            name,
+            depth[1],
+            depth[0],
+            colour[1],
+            colour[0],
+        )
 
 
 AXES = ("x", "y", "z")  # camera axes: rotation about x is pitch, about y yaw, about z roll
