@@ -115,6 +115,8 @@ def _coerce(cls: type, name: str, value: Any, where: str) -> Any:
             return None
         raise ConfigError(f"{where}: {name} cannot be empty")
     if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        if not math.isfinite(value):  # NaN or inf is never a setting: it trained to NaN (--lr inf)
+            raise ConfigError(f"{where}: {name} must be a finite number, got {value!r}")
         return float(value)
     if kind in (int, float, str, bool) and not (
         isinstance(value, kind) and not (kind is int and isinstance(value, bool))

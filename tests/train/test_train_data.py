@@ -162,3 +162,15 @@ def test_the_loader_starts_no_more_workers_than_cores_and_gives_the_same_batches
         warnings.simplefilter("error")  # torch's "worker processes ... suggested max" would fail here
         many = list(loader)
     _assert_same(many, _batches(ds, 0))
+
+
+def test_datasets_stored_at_different_sizes_need_a_size(dataset, tmp_path):
+    """The CLI refuses to train datasets stored at different sizes without --width/--height; the API's
+    PairDataset resized every pair to the first one's size without a word, stretching the others."""
+    other = synthetic_pair_dataset(tmp_path, num_frames=32, width=96, height=72, gap=4)
+    paths = [dataset["dataset"], other["dataset"]]
+    with pytest.raises(InputError, match=r"store their pairs at different sizes \(64x48: .*; 96x72: .*\)"):
+        PairDataset(paths)
+    both = PairDataset(paths, size=(64, 48))
+    assert len(both) == dataset["num_pairs"] + other["num_pairs"] and both[len(both) - 1]["img0"].shape == (3, 48, 64)
+    assert PairDataset([other["dataset"]]).size == (96, 72)

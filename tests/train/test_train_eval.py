@@ -237,8 +237,9 @@ def test_files_that_are_not_checkpoints_are_bad_input(tmp_path):
             load_checkpoint(path)
         with pytest.raises(InputError, match=f"cannot read pretrained weights {path}"):
             load_torchvision_state(path)
-    with pytest.raises(InputError, match="save the model's state_dict"):
+    with pytest.raises(InputError, match="save the model's state_dict") as refused:
         load_checkpoint(module)
+    assert "weights_only" not in str(refused.value)  # torch's advice to load it unsafely is not passed on
     with pytest.raises(InputError, match="it is not a file torch.save wrote"):
         load_torchvision_state(text)
     frames = tmp_path / "frames"

@@ -384,6 +384,57 @@ def test_eval_warns_when_the_ground_truth_is_read_in_other_units(synth, trained,
     assert shown in caplog.text
 
 
+def test_eval_names_what_it_could_not_score(synth, trained, tmp_path, caplog):
+    """A colour frame without a depth map, one whose depth has no valid pixel, and depth read in the
+    wrong units left no trace but the image count (or "no ground-truth depth" when nothing scored);
+    a network whose depth is not finite was blamed on the ground truth."""
+    run = trained[0]
+    frames = find_frames(synth["frames"])[:4]
+    folder = tmp_path / "frames"
+    (folder / "color").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    for i, frame in enumerate(frames):
+        shutil.copy(frame.color, folder / "color" / f"{frame.name}.png")
+        depth = (np.nan_to_num(read_depth(frame.depth, 1000.0)) * 1000).astype(np.uint16)
+        if i != 1:  # frame 1 has no depth map
+            cv2.imwrite(str(folder / "depth" / f"{frame.name}.png"), depth * (i != 2))  # frame 2's is all 0
+    with caplog.at_level("WARNING", logger="weakrect"):
+        result = evaluate(run, folder, depth_scale=1000.0)
+    assert result["num_images"] == 2
+    assert f"1 of 4 colour frames in {folder} have no depth map and are not scored (color/{frames[1].name}.png)" in (
+        caplog.text
+    )
+    assert f"scored 2 of 3 frames: 1 have no ground-truth depth in (0.1, 10) m ({frames[2].name})" in caplog.text
+    with pytest.raises(InputError, match=r"the depth read lies in [\d.]+-[\d.]+ m \(5th-95th percentile, median"):
+        evaluate(run, folder, depth_scale=1.0)  # millimetres read as metres: none in (0.1, 10) m
+    broken = torch.load(run / "model.pt", weights_only=True)
+    broken["weights"]["depth_net.encoder.conv1.weight"].fill_(float("nan"))
+    torch.save(broken, tmp_path / "nan.pt")
+    with pytest.raises(WeakrectError, match="predicts non-finite depth on every frame .*: its training diverged"):
+        evaluate(tmp_path / "nan.pt", folder, depth_scale=1000.0)
+
+
+def test_eval_warns_of_frames_it_squeezes_and_depth_of_another_aspect(synth, trained, tmp_path, caplog):
+    run = trained[0]  # trained at 64 x 48
+    frame = find_frames(synth["frames"])[0]
+    folder = tmp_path / "portrait"
+    (folder / "color").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    depth = (np.nan_to_num(read_depth(frame.depth, 1000.0)) * 1000).astype(np.uint16)
+    colour = np.ascontiguousarray(np.rot90(cv2.imread(str(frame.color))))  # portrait
+    h, w = colour.shape[:2]
+    cv2.imwrite(str(folder / "color" / "a.png"), colour)
+    cv2.imwrite(str(folder / "depth" / "a.png"), cv2.resize(depth, (w, h // 2), interpolation=cv2.INTER_NEAREST))
+    with caplog.at_level("WARNING", logger="weakrect"):
+        evaluate(run, folder, depth_scale=1000.0)
+    assert f"a is {w}x{h} (aspect 0.75) but the network was trained at aspect 1.33" in caplog.text
+    assert f"a: its depth map is {w}x{h // 2} and its colour frame {w}x{h}, another aspect" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="weakrect"):
+        evaluate(run, synth["frames"], stride=9)
+    assert "aspect" not in caplog.text
+
+
 def test_train_and_eval_commands(synth, trained, tmp_path):
     out = tmp_path / "scores.json"
     runner = CliRunner()
@@ -445,3 +496,31 @@ def test_train_and_eval_commands(synth, trained, tmp_path):
     eval_help = runner.invoke(eval_command, ["--help"], terminal_width=240).output
     assert "--protocol [7scenes|nyu|kitti]" in eval_help
     assert "[default: (the protocol's: 10, kitti 80); x>0]" in eval_help
+
+
+def test_a_diverged_run_points_to_a_checkpoint_it_can_resume_from(synth, tmp_path, monkeypatch):
+    """An update that diverges (here the third: it leaves a weight infinite, as a too large step
+    does) gives a NaN loss only at the next step; the checkpoint saved right after it held those
+    weights, though the error called it "the last checkpoint". A checkpoint is now written once the
+    next step's loss is finite, so the one the error names is one to resume from."""
+    real_step, calls = torch.optim.Adam.step, []
+
+    def step(self, *args, **kwargs):
+        out = real_step(self, *args, **kwargs)
+        calls.append(1)
+        if len(calls) == 3:
+            with torch.no_grad():
+                self.param_groups[0]["params"][0].fill_(float("inf"))
+        return out
+
+    monkeypatch.setattr(torch.optim.Adam, "step", step)
+    run = tmp_path / "run"
+    with pytest.raises(WeakrectError, match="the loss is nan at step 4") as failed:
+        train(_config(synth, run, steps=8, checkpoint_every=1))
+    assert "(the state after step 3, which gave this loss, was not saved)" in str(failed.value)
+    saved = load_checkpoint(run / "checkpoints" / "last.pt")
+    assert saved["step"] == 2 and all(torch.isfinite(v).all() for v in saved["model"].values() if v.is_floating_point())
+    monkeypatch.setattr(torch.optim.Adam, "step", real_step)
+    assert np.isfinite(evaluate(run, synth["frames"], stride=9)["abs_rel"])  # RUN/model.pt: step 2's
+    resumed = train(_config(synth, run, steps=4, checkpoint_every=1, resume=True))
+    assert resumed.start_step == 2 and resumed.step == 4

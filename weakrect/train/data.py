@@ -22,6 +22,7 @@ import os
 import signal
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -211,6 +212,25 @@ class PairDataset(Dataset):
     lazily, once per process (reopened after a fork; a pickled dataset carries no handles).
     """
 
+    def _one_stored_size(self) -> tuple[int, int]:
+        """The (width, height) every dataset stores its pairs at (read from each one's first pair);
+        InputError when they differ: resizing all to the first's would stretch the others' pairs."""
+        first: dict[Path, int] = {}
+        for i, ref in enumerate(self.pairs.refs):
+            first.setdefault(Path(ref.shard).parent.parent, i)
+        sizes: dict[tuple[int, int], list[str]] = {}
+        for dataset, i in first.items():
+            h, w = self.read(i)["image0"].shape[:2]
+            sizes.setdefault((w, h), []).append(str(dataset))
+        self.close()
+        if len(sizes) > 1:
+            listed = "; ".join(f"{w}x{h}: {', '.join(paths)}" for (w, h), paths in sizes.items())
+            raise InputError(
+                f"the datasets store their pairs at different sizes ({listed}); pass size=(width, height) to "
+                f"read them all at one size"
+            )
+        return next(iter(sizes))
+
     def __init__(
         self,
         source: PairSource,
@@ -231,9 +251,7 @@ class PairDataset(Dataset):
         self.epoch = 0
         self._perm: tuple[int, np.ndarray] | None = None
         if size is None:
-            h, w = self.read(0)["image0"].shape[:2]
-            self.close()
-            size = (w, h)
+            size = self._one_stored_size()
         if len(size) != 2 or int(size[0]) < 1 or int(size[1]) < 1:
             raise InputError(f"PairDataset size must be (width, height) in pixels, both >= 1; got {tuple(size)}")
         self.size = (int(size[0]), int(size[1]))

@@ -113,4 +113,10 @@ def encoder_weights(choice: str | None) -> tuple[dict[str, torch.Tensor] | None,
         return imagenet_state(), f"imagenet ({imagenet_cache_path()})"
     if choice == "none":
         return None, "none"
-    return load_torchvision_state(choice), f"file {choice}"
+    state = load_torchvision_state(choice)
+    log.info(
+        "initialising the encoders from %s (the ResNet-18 in it); the decoders and the pose head start from random "
+        "initialisation: to continue a run, train it with --resume",
+        choice,
+    )
+    return state, f"file {choice} (encoders)"

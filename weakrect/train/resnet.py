@@ -110,13 +110,18 @@ def read_torch_file(path: str | os.PathLike, what: str) -> Any:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises what its unpickler meets: UnpicklingError, KeyError, ...
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        hint = ""
+        # torch's own text is left out where it would mislead: its advice for a weights-only failure
+        # is to load with weights_only=False, which runs whatever code the file holds
         if not _looks_saved_by_torch(path):
-            hint = "; it is not a file torch.save wrote"
-        elif "weights_only" in str(exc) or "Weights only load failed" in str(exc):
-            hint = "; it pickles objects, not only tensors: save the model's state_dict() instead"
-        raise InputError(f"cannot read {what} {path} ({type(exc).__name__}: {first[:200]}){hint}") from exc
+            raise InputError(f"cannot read {what} {path}: it is not a file torch.save wrote") from exc
+        if "weights_only" in str(exc) or "Weights only load failed" in str(exc):
+            raise InputError(
+                f"cannot read {what} {path}: it pickles objects, not only tensors: save the model's state_dict() "
+                f"instead"
+            ) from exc
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = first if len(first) <= 300 else first[:300] + "..."
+        raise InputError(f"cannot read {what} {path} ({type(exc).__name__}: {first})") from exc
 
 
 # where trainers keep a state dict in the file they save ({"state_dict": ...}: Lightning and many

@@ -317,6 +317,18 @@ def _check_resumable(ckpt: dict[str, Any], cfg: TrainConfig, datasets: list[dict
         raise ConfigError("--resume with other datasets than the run was trained on")
 
 
+def _cpu_copy(obj: Any) -> Any:
+    """A copy of a (nested) state dict with every tensor copied to the CPU, so later updates of the
+    live tensors do not reach it."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().to("cpu", copy=True)
+    if isinstance(obj, dict):
+        return {k: _cpu_copy(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_cpu_copy(v) for v in obj)
+    return obj
+
+
 def _atomic_torch_save(obj: Any, path: Path) -> None:
     """``torch.save`` to ``path`` atomically; WeakrectError naming the file (and the free space) when it
     cannot be written, as on a full disk, where torch raises a RuntimeError of its own."""
@@ -523,9 +535,9 @@ def _train(
     }
     atomic.write_json(run / "config.json", info)
 
-    def save(step: int) -> Path:
+    def snapshot(step: int) -> tuple[dict[str, Any], dict[str, Any]]:
         # the weights alone (RUN/model.pt, what eval and sharing need) apart from the training state
-        # (checkpoints/last.pt: weights, optimiser moments, step; what --resume needs)
+        # (checkpoints/last.pt: weights, optimiser moments, step; what --resume needs), copied now
         about = {
             "step": step,
             "config": to_dict(cfg),
@@ -536,13 +548,26 @@ def _train(
             "weakrect_version": __version__,
         }
         weights = {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
-        state = {"model": weights, "optimizer": optimizer.state_dict(), RNG_KEY: generator.get_state(), **about}
+        moments = _cpu_copy(optimizer.state_dict())
+        state = {"model": weights, "optimizer": moments, RNG_KEY: generator.get_state(), **about}
+        return state, {"weights": weights, **about}
+
+    def write(snap: tuple[dict[str, Any], dict[str, Any]]) -> Path:
+        state, shared = snap
         _atomic_torch_save(state, last)  # first, so that a model.pt always has a last.pt to resume from
-        _atomic_torch_save({"weights": weights, **about}, run / MODEL)
+        _atomic_torch_save(shared, run / MODEL)
         if cfg.runtime.keep_checkpoints:
-            _atomic_torch_save(state, ckpt_dir / f"step_{step:07d}.pt")
-        progress("checkpoint", step=step, model=run / MODEL)
+            _atomic_torch_save(state, ckpt_dir / f"step_{state['step']:07d}.pt")
+        progress("checkpoint", step=state["step"], model=run / MODEL)
         return last
+
+    def save(step: int) -> Path:
+        return write(snapshot(step))
+
+    # A checkpoint taken during training is written only once the next step's loss is finite: the
+    # update before it may have diverged (the weights finite, the next forward not), and the
+    # checkpoint a non-finite loss points to must be one to resume from.
+    pending: tuple[dict[str, Any], dict[str, Any]] | None = None
 
     step = start
     first_loss = last_loss = None
@@ -568,7 +593,12 @@ def _train(
                 loss = values["loss"]
                 if not math.isfinite(loss):
                     kept = f"the last checkpoint is {last}" if last.is_file() else "no checkpoint was written yet"
+                    if pending is not None:  # its weights gave this loss: not one to resume from
+                        kept += f" (the state after step {step}, which gave this loss, was not saved)"
                     raise WeakrectError(f"the loss is {loss} at step {step + 1}; {kept}")
+                if pending is not None:
+                    write(pending)
+                    pending = None
                 optimizer.zero_grad(set_to_none=True)
                 terms["loss"].backward()
                 optimizer.step()
@@ -595,7 +625,7 @@ def _train(
                 if stop.requested:
                     break
                 if step % cfg.runtime.checkpoint_every == 0 and step < total:
-                    save(step)
+                    pending = snapshot(step)  # written once the next step's loss is finite
                     if val_set is not None:
                         _write_validation(metrics, step, model, val_set, cfg, device)
             save(step)
