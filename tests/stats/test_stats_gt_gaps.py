@@ -190,6 +190,14 @@ def test_an_unfinished_dataset_is_named_as_such(dataset, tmp_path, small_synthet
         assert r.exit_code == 2, r.output
         assert "is not a finished weakrect dataset: no manifest.json" in r.output and "rerun" in r.output
         assert "no frame images" not in r.output
+    # train, inspect and export said "make one with `weakrect preprocess INPUT ...`" of the same folder
+    for command in (
+        ["train", str(partial), "--out", str(tmp_path / "run")],
+        ["inspect", str(partial)],
+        ["export", str(partial), str(tmp_path / "exported")],
+    ):
+        r = runner.invoke(main, command)
+        assert r.exit_code == 2 and "interrupted or is still working; rerun the same command" in r.output, command
 
 
 # ---------------------------------------------------------------------------------------------

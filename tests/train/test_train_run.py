@@ -524,3 +524,28 @@ def test_a_diverged_run_points_to_a_checkpoint_it_can_resume_from(synth, tmp_pat
     assert np.isfinite(evaluate(run, synth["frames"], stride=9)["abs_rel"])  # RUN/model.pt: step 2's
     resumed = train(_config(synth, run, steps=4, checkpoint_every=1, resume=True))
     assert resumed.start_step == 2 and resumed.step == 4
+
+
+def test_eval_refuses_an_out_it_cannot_write_before_scoring(synth, trained, tmp_path, monkeypatch):
+    import weakrect.train.evaluate as evaluation
+
+    scored = []
+    monkeypatch.setattr(evaluation, "depth_metrics", lambda *a, **k: scored.append(1))
+    (tmp_path / "taken").mkdir()
+    with pytest.raises(InputError, match="--out .*taken: a folder"):
+        evaluate(trained[0], synth["frames"], tmp_path / "taken")
+    assert scored == []  # refused before any frame was scored (it failed after all of them)
+
+
+def test_a_dataset_given_twice_is_said(synth, tmp_path, caplog):
+    twice = [str(synth["dataset"]), str(synth["dataset"]) + "/"]
+    with caplog.at_level("WARNING", logger="weakrect"):
+        result = train(_config(synth, tmp_path / "run", steps=1, datasets=twice))
+    assert f"{os.path.realpath(synth['dataset'])} is given 2 times" in caplog.text
+    assert result.num_pairs == 2 * len(find_pairs(synth))
+
+
+def find_pairs(synth):
+    from weakrect.dataset.reader import list_pairs
+
+    return list_pairs([synth["dataset"]])

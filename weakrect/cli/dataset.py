@@ -10,7 +10,7 @@ import click
 
 from ..config import to_toml
 from ..dataset.export import FORMATS, export
-from ..dataset.manifest import MANIFEST, load_manifest
+from ..dataset.manifest import MANIFEST, load_manifest, not_a_dataset
 from ..dataset.verify import contact_sheet, verify
 from ..errors import DatasetError, InputError
 from ..io import atomic
@@ -26,10 +26,7 @@ def check_datasets(datasets: tuple[str, ...]) -> None:
     A dataset whose manifest is damaged is the library's DatasetError (exit 1)."""
     for dataset in datasets:
         if not (Path(dataset) / MANIFEST).is_file():
-            raise InputError(
-                f"{dataset} is not a weakrect dataset (no {MANIFEST}); "
-                f"make one with `weakrect preprocess INPUT {dataset}`"
-            )
+            raise InputError(not_a_dataset(dataset))
 
 
 @main.command("inspect")

@@ -9,7 +9,8 @@ from typing import Any
 
 from ..errors import DatasetError
 from ..io import atomic
-from .shards import FORMAT, VERSION
+from ..io.lock import RUN_FILE, STATE_DIR, WORK_DIR
+from .shards import FORMAT, SHARD_DIR, VERSION
 
 MANIFEST = "manifest.json"
 
@@ -19,11 +20,31 @@ def write_manifest(out_dir: str | os.PathLike, manifest: dict[str, Any]) -> None
     atomic.write_json(Path(out_dir) / MANIFEST, manifest)
 
 
+def unfinished_output(folder: str | os.PathLike) -> bool:
+    """Whether a folder without a manifest is a ``preprocess`` OUTPUT (its run file, state or work
+    folder, or shards): a dataset being made, or whose run was interrupted."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return False
+    marks = [folder / RUN_FILE, folder / STATE_DIR, folder / WORK_DIR]
+    return any(m.exists() for m in marks) or any((folder / SHARD_DIR).glob("*.h5"))
+
+
+def not_a_dataset(folder: str | os.PathLike) -> str:
+    """Why ``folder`` (which has no manifest) is not a dataset, and what to do, for a message."""
+    if unfinished_output(folder):
+        return (
+            f"{folder} is not a finished weakrect dataset: no {MANIFEST} (a `weakrect preprocess` into it was "
+            "interrupted or is still working; rerun the same command to finish it)"
+        )
+    return f"{folder} is not a weakrect dataset (no {MANIFEST}); make one with `weakrect preprocess INPUT {folder}`"
+
+
 def load_manifest(dataset: str | os.PathLike) -> dict[str, Any]:
     """Read and check a dataset's manifest; raises DatasetError when it is missing or foreign."""
     path = Path(dataset) / MANIFEST
     if not path.is_file():
-        raise DatasetError(f"{dataset} is not a finished weakrect dataset: no {MANIFEST}")
+        raise DatasetError(not_a_dataset(dataset))
     try:
         manifest = json.loads(path.read_text())
     except (OSError, ValueError) as exc:

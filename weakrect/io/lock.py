@@ -20,6 +20,7 @@ log = logging.getLogger("weakrect")
 STATE_DIR = ".weakrect"  # kept across runs: the run lock (and preprocess's per-video records)
 LOCK_FILE = "run.lock"
 RUN_FILE = ".weakrect-run.json"  # a preprocess OUTPUT's: the fingerprint of the run that owns the folder
+WORK_DIR = ".work"  # a preprocess OUTPUT's caches of a run in progress (features, video key frames)
 
 
 class RunLock:

@@ -23,12 +23,11 @@ from ..dataset.manifest import MANIFEST
 from ..errors import InputError, OutputMismatchError
 from ..io import atomic
 from ..io.frames import safe_name
-from ..io.lock import LOCK_FILE, RUN_FILE, STATE_DIR, RunLock, acquire_lock  # noqa: F401 (OUTPUT's lock)
+from ..io.lock import LOCK_FILE, RUN_FILE, STATE_DIR, WORK_DIR, RunLock, acquire_lock  # noqa: F401 (OUTPUT's lock)
 from .sampling import Unit
 
 log = logging.getLogger("weakrect")
 
-WORK_DIR = ".work"  # caches of a run in progress (features, video key frames)
 CACHE_KINDS = ("features", "frames", "poses")
 
 

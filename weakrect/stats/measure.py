@@ -57,7 +57,7 @@ import numpy as np
 
 from ..config import merge
 from ..dataset import shards
-from ..dataset.manifest import MANIFEST, load_manifest
+from ..dataset.manifest import MANIFEST, load_manifest, not_a_dataset, unfinished_output
 from ..dataset.reader import walk_pairs
 from ..errors import ConfigError, DatasetError, InputError
 from ..geometry import rotation_flow_split
@@ -66,7 +66,6 @@ from ..io.frames import read_frame
 from ..io.groundtruth import GTSequence, detect_layout, find_gt_sequences, frame_folders, load_gt_sequence
 from ..io.sequences import Sequence, discover_sequences, sequence_name, walk_folders, walk_sequences
 from ..preprocess.matching import MatchingConfig, extract_features, match_pair
-from ..preprocess.output import RUN_FILE, STATE_DIR, WORK_DIR
 from ..preprocess.pose import PoseConfig, estimate_pose
 from ..preprocess.rectify import undistort_points
 from ..preprocess.sampling import key_frame_indices, pair_seed
@@ -482,11 +481,8 @@ def compute_stats(
     if not src.exists():
         raise InputError(f"source {src} does not exist")
     is_dataset = (src / MANIFEST).is_file()
-    if not is_dataset and _unfinished_output(src):
-        raise InputError(
-            f"{src} is not a finished weakrect dataset: no {MANIFEST} (a `weakrect preprocess` into it was "
-            "interrupted or is still working; rerun the same command to finish it)"
-        )
+    if not is_dataset and unfinished_output(src):
+        raise InputError(not_a_dataset(src))
     if gt_root is not None and not is_dataset:
         raise InputError(f"--gt-root applies to a weakrect dataset; {src} has no {MANIFEST}")
     if gt_root is not None and not Path(gt_root).is_dir():
@@ -561,12 +557,3 @@ def skip_note(skipped: list[SkippedPair] | list[dict[str, Any]]) -> str:
     reasons = Counter(p.reason if isinstance(p, SkippedPair) else p["reason"] for p in skipped)
     why = "; ".join(f"{n} {r}, {SKIP_REASONS.get(r, r)}" for r, n in reasons.most_common())
     return f"skipped {len(skipped)} pair(s) that could not be measured: {why}"
-
-
-def _unfinished_output(folder: Path) -> bool:
-    """Whether a folder without a manifest is a ``preprocess`` OUTPUT (its run file, state or work folder,
-    or shards): a dataset being made, or whose run was interrupted."""
-    if not folder.is_dir():
-        return False
-    marks = [folder / RUN_FILE, folder / STATE_DIR, folder / WORK_DIR]
-    return any(m.exists() for m in marks) or any((folder / shards.SHARD_DIR).glob("*.h5"))

@@ -244,6 +244,11 @@ def evaluate(
         raise InputError("--stride must be >= 1")
     if not 0 <= min_depth < max_depth:
         raise InputError("need 0 <= --min-depth < --max-depth")
+    if out is not None:  # a folder that cannot take the result is said before the scoring, not after
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.is_dir() or not os.access(out.parent, os.W_OK):
+            raise InputError(f"--out {out}: {'a folder' if out.is_dir() else 'its folder cannot be written'}")
     predictor = DepthPredictor(run_or_checkpoint, device, precision)
     model_rows, constant_rows, correlations = [], [], []
     measured = in_range = 0  # ground-truth pixels with a depth (inside the crop), and those scored

@@ -27,6 +27,7 @@ import math
 import os
 import signal
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -256,6 +257,15 @@ def _dataset_fingerprints(datasets: list[str]) -> list[dict[str, str]]:
     return rows
 
 
+def _warn_repeated_datasets(datasets: list[str]) -> None:
+    """A dataset given more than once is trained on that many times as often: said, in case it is a
+    slip (``weakrect train ds ds``) and not a weighting."""
+    counts = Counter(os.path.realpath(d) for d in datasets)
+    for path, n in counts.items():
+        if n > 1:
+            log.warning("%s is given %d times: its pairs are drawn %d times as often as once", path, n, n)
+
+
 def _check_stored_sizes(datasets: list[str], size: tuple[int, int] | None) -> None:
     """InputError when the datasets store their pairs at different sizes and no training size is
     given: training at the first one's would stretch the others' pairs without a word."""
@@ -479,6 +489,7 @@ def _train(
 
     size = (cfg.data.width, cfg.data.height) if cfg.data.width is not None and cfg.data.height is not None else None
     _check_stored_sizes(cfg.datasets, size)
+    _warn_repeated_datasets(cfg.datasets)
     train_refs, val_refs = split_pairs(list_pairs(cfg.datasets), cfg.data.val_fraction)
     if cfg.data.val_fraction > 0 and not val_refs:
         log.warning(
@@ -502,6 +513,8 @@ def _train(
             )
         model.load_state_dict(ckpt["model"])
         start = int(ckpt["step"])
+        if start == total:
+            log.info("%s has trained its %d steps already: nothing to do (a larger --steps trains it on)", run, total)
         initialised = ckpt.get("initialised_from", "resumed")
     else:
         weights, initialised = encoder_weights(cfg.model.pretrained)
