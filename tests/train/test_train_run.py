@@ -549,3 +549,9 @@ def find_pairs(synth):
     from weakrect.dataset.reader import list_pairs
 
     return list_pairs([synth["dataset"]])
+
+
+def test_resume_of_a_run_that_is_not_there_makes_nothing(synth, tmp_path):
+    with pytest.raises(ConfigError, match="--resume: .*missing does not exist"):
+        train(_config(synth, tmp_path / "missing", steps=1, resume=True))
+    assert not (tmp_path / "missing").exists()  # it left missing/.weakrect/ (its lock) behind

@@ -428,6 +428,8 @@ def train(
     if run.exists() and not run.is_dir():
         raise InputError(f"--out {run} exists and is not a folder")
     _refuse_foreign_out(run)
+    if cfg.resume and not run.is_dir():  # said before anything is made there
+        raise ConfigError(f"--resume: {run} does not exist; without --resume it starts a new run there")
     run.mkdir(parents=True, exist_ok=True)
     # one run at a time in a folder: a second would take the first's records for a dead run's
     lock = acquire_lock(run, "--out")
