@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from weakrect.cli import main
 from weakrect.cli.dataset import export_command
 from weakrect.dataset import manifest as manifest_io
 from weakrect.dataset import shards
@@ -138,6 +139,37 @@ def test_export_refuses_a_non_empty_folder_and_unknown_formats(dataset, tmp_path
     with pytest.raises(ConfigError):
         export(src, tmp_path / "new", "monodepth2")
     assert not (tmp_path / "new").exists() and not (tmp_path / "new.partial").exists()
+
+
+def test_overwrite_replaces_only_an_earlier_export_and_keeps_it_until_the_new_one_is_whole(
+    dataset, tmp_path, monkeypatch
+):
+    """A rerun of export into its own earlier output was refused with no way to replace it."""
+    src, _ = dataset
+    out = tmp_path / "out"
+    export(src, out)
+    (out / "stale.txt").write_text("from before")
+    with pytest.raises(InputError, match="exists and is not an empty folder"):
+        export(src, out)  # without --overwrite: refused, as before
+    result = CliRunner().invoke(export_command, [str(src), str(out), "--overwrite", "--val-fraction", "0.5"])
+    assert result.exit_code == 0, result.output
+    assert not (out / "stale.txt").exists() and (out / "val.txt").read_text().strip()  # the new export
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no old or partial folder left beside it
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    refused = CliRunner().invoke(main, ["export", str(src), str(mine), "--overwrite"])
+    assert refused.exit_code == 2 and "replaces only an earlier export" in refused.output
+    assert (mine / "notes.txt").read_text() == "mine"
+
+    def fail(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    monkeypatch.setattr("weakrect.dataset.export.np.savetxt", fail)
+    with pytest.raises(WeakrectError, match="No space left on device"):
+        export(src, out, overwrite=True)
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before  # the earlier export is intact
 
 
 def test_folder_names_are_safe_and_distinct():

@@ -84,7 +84,15 @@ def inspect_command(dataset: str, sheet: str | None, num_pairs: int) -> None:
     "folders: leave it empty (0) and list your own validation folders there.",
 )
 @click.option("--jpeg-quality", type=click.IntRange(0, 100), default=95, show_default=True)
-def export_command(dataset: str, directory: str, format_: str, val_fraction: float, jpeg_quality: int) -> None:
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Replace DIRECTORY when it holds an earlier export (no other folder is replaced); the old one "
+    "stays until the new one is complete.",
+)
+def export_command(
+    dataset: str, directory: str, format_: str, val_fraction: float, jpeg_quality: int, overwrite: bool
+) -> None:
     """Write DATASET to DIRECTORY in another trainer's layout (sc-depth: SC-SfMLearner's pair folders)."""
     check_datasets((dataset,))
     t0 = time.monotonic()
@@ -97,6 +105,7 @@ def export_command(dataset: str, directory: str, format_: str, val_fraction: flo
             val_fraction=val_fraction,
             jpeg_quality=jpeg_quality,
             progress=lambda done, total: display.update(task, completed=done, total=total or None),
+            overwrite=overwrite,
         )
     elapsed = time.monotonic() - t0
     t = ui.table(["sequence", "folder", "pairs", "split"])

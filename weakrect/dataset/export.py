@@ -63,22 +63,30 @@ def export_sc_depth(
     val_fraction: float = 0.0,
     jpeg_quality: int = 95,
     progress: Callable[[int, int], None] | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Write ``dataset`` to ``out_dir`` in the layout above and return the summary also written to
-    ``export.json``. ``out_dir`` must not exist or be empty; the layout is built beside it and
-    renamed into place, so a failed export leaves nothing half-written under that name.
+    ``export.json``. ``out_dir`` must not exist or be empty, or, with ``overwrite``, be an earlier
+    export (its ``export.json`` names weakrect; no other folder is ever replaced); the layout is built
+    beside it and renamed into place, so a failed export leaves nothing half-written under that name
+    (and an earlier export in place).
     ``progress(done, total)`` is called after each pair written."""
     if not 0.0 <= val_fraction < 1.0:
         raise ConfigError("--val-fraction must be in [0, 1)")
     if not 0 <= jpeg_quality <= 100:
         raise ConfigError("--jpeg-quality must be 0-100")
     out_dir = Path(out_dir).resolve()  # must be new or empty: atomic_folder refuses anything else
+    replace = False
+    if overwrite and out_dir.is_dir() and any(out_dir.iterdir()):
+        if not is_export(out_dir):
+            raise InputError(f"--overwrite replaces only an earlier export; {out_dir} holds no weakrect export.json")
+        replace = True
     manifest = load_manifest(dataset)
     total = sum(int(shard.get("num_pairs", 0)) for shard in manifest["shards"])
 
     # built under a fresh hidden name beside DIRECTORY (never a folder of the user's, nor another
     # export's) and renamed into place when complete
-    with atomic.atomic_folder(out_dir) as tmp:
+    with atomic.atomic_folder(out_dir, replace=replace) as tmp:
         counts: dict[str, int] = {}
         width = max(6, len(str(total - 1)))  # one width, so that sorted names keep pairs together
         folders: dict[str, str] = {}
@@ -126,6 +134,14 @@ def export_sc_depth(
         }
         (tmp / "export.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def is_export(folder: Path) -> bool:
+    """Whether ``folder`` holds a weakrect export (its ``export.json`` names the weakrect that wrote it)."""
+    try:
+        return "weakrect_version" in json.loads((folder / "export.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return False
 
 
 def export(

@@ -82,13 +82,15 @@ def fsync_dir(path: str | os.PathLike) -> None:
 
 
 @contextlib.contextmanager
-def atomic_folder(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_folder(path: str | os.PathLike, replace: bool = False) -> Iterator[Path]:
     """Build a folder under a fresh hidden name beside ``path`` (``.NAME.XXXX.partial``, never a
     folder of the user's) and rename it to ``path`` when the block ends without an exception; else
-    remove it. InputError unless ``path`` is new or an empty folder; the folder gets the permissions of
-    one made by ``mkdir`` (not ``mkdtemp``'s 0700)."""
+    remove it. InputError unless ``path`` is new or an empty folder, or ``replace`` (the caller has
+    checked that the folder is its own to replace): then the old folder is moved aside only once the
+    new one is complete, and removed after the new one took its name. The folder gets the permissions
+    of one made by ``mkdir`` (not ``mkdtemp``'s 0700)."""
     path = Path(path)
-    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+    if path.exists() and (not path.is_dir() or (any(path.iterdir()) and not replace)):
         raise InputError(f"{path} exists and is not an empty folder")
     for above in [path.parent, *path.parent.parents]:  # the nearest existing folder above must be one
         if above.exists():
@@ -102,9 +104,16 @@ def atomic_folder(path: str | os.PathLike) -> Iterator[Path]:
         os.umask(umask)
         os.chmod(tmp, 0o777 & ~umask)
         yield tmp
+        old = None
         if path.exists():
-            path.rmdir()
+            if any(path.iterdir()):
+                old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+                os.replace(path, old / path.name)
+            else:
+                path.rmdir()
         os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
