@@ -263,3 +263,19 @@ def test_twelve_bit_data_in_16_bit_pngs_is_named_before_any_work(small_synthetic
     assert re.search(r"at most \d+ of 255", caplog.text) and re.search(
         r"\(frame-000000.color.png: at most \d+\)", caplog.text
     )
+
+
+def test_a_stats_record_among_frames_leaves_them_a_sequence(small_synthetic, tmp_path):
+    """`weakrect stats FRAMES --out FRAMES` writes stats.json and stats.png among the frames: that
+    folder stays a sequence; a folder holding only a stats record and its plot is weakrect's output."""
+    import json
+
+    seq = _frames_only(small_synthetic["dir"], tmp_path / "room")
+    (seq / "stats.json").write_text(json.dumps({"flow_unit": "source px"}))
+    assert sequences.weakrect_output(seq) is None
+    plots = tmp_path / "plots"
+    plots.mkdir()
+    (plots / "stats.json").write_text(json.dumps({"flow_unit": "source px"}))
+    shutil.copy(next(seq.glob("*.color.png")), plots / "stats.png")
+    assert sequences.weakrect_output(plots) == "stats.json"
+    assert [s.name for s in sequences.discover_sequences(tmp_path)] == ["room"]

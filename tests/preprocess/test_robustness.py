@@ -559,3 +559,43 @@ def test_no_more_workers_start_than_the_run_has_tasks(small_synthetic, reference
     # the tasks: the unit's two-view task (graph mode) and its warp task, and the feature tasks
     assert 2 <= events["plan"]["workers"] <= 2 + events["plan"]["feature_frames"]
     assert sorted(pairs_of(tmp_path / "ds")) == sorted(reference[1])  # the same pairs, in one shard
+
+
+def test_two_threads_build_shards_of_one_name_at_once(tmp_path):
+    """Shards are built in memory by HDF5, which took two in-memory files of one name (the same unit
+    of one sequence, two OUTPUTs, built by two threads: Dask's threaded workers) for one file."""
+    import threading
+
+    records, errors = _records(n=6), []
+
+    def build(folder):
+        try:
+            for _ in range(5):
+                shards.write_shard(tmp_path / folder / "seq.u00000.h5", records, {"unit": 0})
+        except Exception as exc:  # noqa: BLE001 (collected for the assertion)
+            errors.append(exc)
+
+    threads = [threading.Thread(target=build, args=(name,)) for name in ("A", "B")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    for name in ("A", "B"):
+        with h5py.File(tmp_path / name / "seq.u00000.h5", "r") as f:
+            assert np.array_equal(shards.read_pair(f, "pairs/000005")["image0"], records[5].image0)
+
+
+def test_the_worker_cap_counts_the_cores_joblib_counts_and_keeps_two(monkeypatch):
+    """-1 is one worker per core this process may use (joblib's count: affinity and cgroup quotas, not
+    os.cpu_count's every core of the host); a run with fewer tasks than that gets as many workers as
+    tasks, never fewer than two when more than one was asked for."""
+    import joblib
+
+    from weakrect.preprocess import driver
+
+    monkeypatch.setattr(joblib, "cpu_count", lambda *a, **k: 4)
+    assert driver.usable_cores() == 4
+    assert [driver.capped_jobs(-1, n) for n in (0, 1, 3, 4, 100)] == [2, 2, 3, 4, 4]
+    assert [driver.capped_jobs(64, n) for n in (1, 10, 100)] == [2, 10, 64]
+    assert driver.capped_jobs(1, 100) == 1 and driver.capped_jobs(2, 1) == 2

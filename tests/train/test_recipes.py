@@ -97,6 +97,9 @@ def test_imagenet_weights_come_from_the_hub_cache(tmp_path, monkeypatch):
     state = {k: torch.full_like(v, 0.5) for k, v in ResNet18Encoder().state_dict().items()}
     state["fc.weight"] = torch.zeros(1000, 512)  # a torchvision classifier's extra keys are ignored
     torch.save(state, path)
+    import hashlib
+
+    monkeypatch.setattr(pretrained, "IMAGENET_SHA256_PREFIX", hashlib.sha256(path.read_bytes()).hexdigest()[:8])
     weights, what = pretrained.encoder_weights("imagenet")
     assert what.startswith("imagenet") and torch.equal(weights["conv1.weight"], state["conv1.weight"])
 
@@ -293,3 +296,29 @@ def test_imagenet_weights_are_fetched_into_a_fresh_hub_cache(tmp_path, monkeypat
     assert pretrained.imagenet_cache_path().read_bytes() == body
     weights, what = pretrained.encoder_weights("imagenet")  # the server is gone: read from the cache
     assert torch.equal(weights["conv1.weight"], state["conv1.weight"])
+    # a cached file cut short (a power cut before the rename was flushed) is fetched again
+    cached = pretrained.imagenet_cache_path()
+    cached.write_bytes(body[: len(body) // 2])
+    server = _Server(body)
+    monkeypatch.setattr(pretrained, "IMAGENET_URL", server.url(f"resnet18-{prefix}.pth"))
+    try:
+        weights, what = pretrained.encoder_weights("auto")
+    finally:
+        server.close()
+    assert what.startswith("imagenet") and cached.read_bytes() == body
+
+
+def test_a_hub_cache_that_cannot_be_made_is_a_typed_error_and_auto_falls_back(tmp_path, monkeypatch, caplog):
+    from weakrect.errors import WeakrectError
+
+    (tmp_path / "file").write_text("not a folder")
+    server = _Server(b"x" * 100)
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "file" / "torch"))  # below a file: cannot be made
+    monkeypatch.setattr(pretrained, "IMAGENET_URL", server.url())
+    try:
+        with pytest.raises(WeakrectError, match="fetching .* failed"):
+            pretrained.fetch_file(server.url(), pretrained.imagenet_cache_path())
+        weights, what = pretrained.encoder_weights("auto")
+    finally:
+        server.close()
+    assert weights is None and what.startswith("none") and "random initialisation" in caplog.text

@@ -410,7 +410,9 @@ def test_eval_names_what_it_could_not_score(synth, trained, tmp_path, caplog):
     broken = torch.load(run / "model.pt", weights_only=True)
     broken["weights"]["depth_net.encoder.conv1.weight"].fill_(float("nan"))
     torch.save(broken, tmp_path / "nan.pt")
-    with pytest.raises(WeakrectError, match="predicts non-finite depth on every frame .*: its training diverged"):
+    with pytest.raises(
+        WeakrectError, match="predicts non-finite depth everywhere on every frame .*: its training diverged"
+    ):
         evaluate(tmp_path / "nan.pt", folder, depth_scale=1000.0)
 
 
@@ -501,8 +503,9 @@ def test_train_and_eval_commands(synth, trained, tmp_path):
 def test_a_diverged_run_points_to_a_checkpoint_it_can_resume_from(synth, tmp_path, monkeypatch):
     """An update that diverges (here the third: it leaves a weight infinite, as a too large step
     does) gives a NaN loss only at the next step; the checkpoint saved right after it held those
-    weights, though the error called it "the last checkpoint". A checkpoint is now written once the
-    next step's loss is finite, so the one the error names is one to resume from."""
+    weights, though the error called it "the last checkpoint". The checkpoint it replaced is now kept
+    until the next step's loss is finite, and put back when it is not, so the one the error names
+    is one to resume from; the suspect one is kept aside."""
     real_step, calls = torch.optim.Adam.step, []
 
     def step(self, *args, **kwargs):
@@ -517,9 +520,12 @@ def test_a_diverged_run_points_to_a_checkpoint_it_can_resume_from(synth, tmp_pat
     run = tmp_path / "run"
     with pytest.raises(WeakrectError, match="the loss is nan at step 4") as failed:
         train(_config(synth, run, steps=8, checkpoint_every=1))
-    assert "(the state after step 3, which gave this loss, was not saved)" in str(failed.value)
+    assert "last.pt (step 2); step 3's, whose weights gave this loss, is kept as" in str(failed.value)
     saved = load_checkpoint(run / "checkpoints" / "last.pt")
     assert saved["step"] == 2 and all(torch.isfinite(v).all() for v in saved["model"].values() if v.is_floating_point())
+    suspect = load_checkpoint(run / "checkpoints" / "last.diverged.pt")  # kept, not lost
+    assert suspect["step"] == 3 and not all(torch.isfinite(v).all() for v in suspect["model"].values())
+    assert load_checkpoint(run / "model.pt")["step"] == 2 and not list(run.rglob("*.previous.pt"))
     monkeypatch.setattr(torch.optim.Adam, "step", real_step)
     assert np.isfinite(evaluate(run, synth["frames"], stride=9)["abs_rel"])  # RUN/model.pt: step 2's
     resumed = train(_config(synth, run, steps=4, checkpoint_every=1, resume=True))
@@ -535,6 +541,27 @@ def test_eval_refuses_an_out_it_cannot_write_before_scoring(synth, trained, tmp_
     with pytest.raises(InputError, match="--out .*taken: a folder"):
         evaluate(trained[0], synth["frames"], tmp_path / "taken")
     assert scored == []  # refused before any frame was scored (it failed after all of them)
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(InputError, match="its folder cannot be made"):  # was a bare FileExistsError
+        evaluate(trained[0], synth["frames"], tmp_path / "afile" / "scores.json")
+
+
+def test_a_few_non_finite_pixels_are_a_warning_not_a_diverged_network(synth, trained, monkeypatch, caplog):
+    import weakrect.train.evaluate as evaluation
+
+    real = evaluation.DepthPredictor.__call__
+
+    def one_bad_pixel(self, rgb, shape=None):
+        depth = real(self, rgb, shape)
+        depth[0, 0] = np.nan
+        return depth
+
+    monkeypatch.setattr(evaluation.DepthPredictor, "__call__", one_bad_pixel)
+    with caplog.at_level("WARNING", logger="weakrect"):
+        result = evaluate(trained[0], synth["frames"], stride=9)
+    assert np.isfinite(result["abs_rel"]) and result["num_images"] >= 3
+    assert "predicts non-finite depth on" in caplog.text and "those pixels are not scored" in caplog.text
+    assert "no ground-truth depth" not in caplog.text
 
 
 def test_a_dataset_given_twice_is_said(synth, tmp_path, caplog):
@@ -555,3 +582,28 @@ def test_resume_of_a_run_that_is_not_there_makes_nothing(synth, tmp_path):
     with pytest.raises(ConfigError, match="--resume: .*missing does not exist"):
         train(_config(synth, tmp_path / "missing", steps=1, resume=True))
     assert not (tmp_path / "missing").exists()  # it left missing/.weakrect/ (its lock) behind
+
+
+def test_a_run_that_dies_after_a_checkpoint_resumes_from_it(synth, tmp_path, monkeypatch):
+    """The checkpoint is on disk as soon as its step ends (the one it replaced kept beside it until
+    the next step's loss is finite): a run that dies right after it resumes from it, and the resumed
+    run's first finite loss settles it."""
+    import weakrect.train.trainer as trainer
+
+    real, calls = trainer.training_losses, []
+
+    def dies_at_the_fifth(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 5:
+            raise RuntimeError("killed")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "training_losses", dies_at_the_fifth)
+    run = tmp_path / "run"
+    with pytest.raises(RuntimeError, match="killed"):
+        train(_config(synth, run, steps=8, checkpoint_every=2))
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 4
+    assert load_checkpoint(run / "checkpoints" / "last.previous.pt")["step"] == 2  # until step 5's loss
+    monkeypatch.setattr(trainer, "training_losses", real)
+    resumed = train(_config(synth, run, steps=6, checkpoint_every=2, resume=True))
+    assert resumed.start_step == 4 and resumed.step == 6 and not list(run.rglob("*.previous.pt"))

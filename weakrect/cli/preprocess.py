@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -15,6 +14,7 @@ from ..errors import InputError, NothingKeptError
 from ..io.intrinsics import parse_distortion_option, parse_intrinsics_option
 from ..preprocess import PreprocessConfig, preprocess, resolve_config
 from ..preprocess.config import DEFAULT_PRESET, ExecutionConfig, presets
+from ..preprocess.driver import usable_cores
 from ..preprocess.filters import REASONS
 from . import ui
 from .app import main
@@ -132,8 +132,8 @@ def workers_text(execution: ExecutionConfig, ran: int | None = None) -> str:
         return f"on the Dask cluster {execution.scheduler}"
     if execution.backend == "sequential":
         return "in this process"
-    asked = (os.cpu_count() or 1) if execution.jobs == -1 else execution.jobs
-    jobs = asked if ran is None else ((os.cpu_count() or 1) if ran == -1 else ran)
+    asked = usable_cores() if execution.jobs == -1 else execution.jobs
+    jobs = asked if ran is None else (usable_cores() if ran == -1 else ran)
     if jobs == 1:
         return "in this process" + (" (one task)" if asked > 1 else "")
     if jobs < asked:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -110,7 +111,10 @@ def write_shard(
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    image = _shard_image(pairs, attrs, compression, path.name)
+    try:
+        image = _shard_image(pairs, attrs, compression)
+    except (OSError, MemoryError) as exc:  # HDF5's own failures, in memory
+        raise WeakrectError(f"cannot build the shard {path} in memory: {exc}") from exc
     try:
         with atomic.atomic_path(path) as tmp:
             tmp.write_bytes(image)
@@ -118,10 +122,11 @@ def write_shard(
         raise WeakrectError(f"cannot write {path} ({len(image) / 2**20:.1f} MiB): {atomic.why(exc, path)}") from exc
 
 
-def _shard_image(pairs: list[PairRecord], attrs: dict[str, Any], compression: str, name: str) -> bytes:
-    """A shard's file content, written by HDF5 into memory."""
+def _shard_image(pairs: list[PairRecord], attrs: dict[str, Any], compression: str) -> bytes:
+    """A shard's file content, written by HDF5 into memory (under a name of its own: HDF5 takes two
+    in-memory files of one name, built at once by two threads, for the same file)."""
     filter_, level = COMPRESSION[compression]
-    with h5py.File(name, "w", libver=LIBVER, driver="core", backing_store=False) as f:
+    with h5py.File(f"{uuid.uuid4().hex}.h5", "w", libver=LIBVER, driver="core", backing_store=False) as f:
         f.attrs["format"] = FORMAT
         f.attrs["version"] = VERSION
         f.attrs["unit"] = json.dumps(attrs, sort_keys=True)

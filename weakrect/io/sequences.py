@@ -141,6 +141,12 @@ def weakrect_output(folder: Path) -> str | None:
         record = folder / name
         try:
             if record.is_file() and record.stat().st_size < 1 << 20 and key in json.loads(record.read_text()):
+                # `stats FRAMES --out FRAMES` writes its record among the frames: a folder of frames
+                # stays one (only its stats.png is not a frame); a stats folder holds no other image
+                if name == "stats.json" and any(
+                    is_frame_file(f) and f.name != "stats.png" for f in folder.iterdir() if f.is_file()
+                ):
+                    continue
                 return name
         except (OSError, ValueError, TypeError):
             continue

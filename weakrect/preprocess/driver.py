@@ -94,6 +94,21 @@ class SequenceWork:
         return len(self.units) + len(self.pose_units or []) + -(-len(self.feature_keys) // FEATURE_CHUNK)
 
 
+def usable_cores() -> int:
+    """The cores this process may use, as joblib counts them for ``--jobs -1`` (affinity and cgroup
+    quotas included: a container or a Slurm job of 4 CPUs on a 64-core host has 4)."""
+    import joblib
+
+    return max(1, int(joblib.cpu_count()))
+
+
+def capped_jobs(jobs: int, tasks: int) -> int:
+    """``--jobs`` (-1: one per usable core) capped at the run's ``tasks``, but never below two when
+    more than one was asked for (the work stays in worker processes)."""
+    asked = usable_cores() if jobs == -1 else jobs
+    return asked if asked <= 1 or tasks >= asked else max(tasks, 2)
+
+
 def plan_sequences(seqs: list[Sequence], every: int) -> list[SequencePlan]:
     """Select key frames and check frame sizes; videos are checked to decode (frames cached later)."""
     plans = []
@@ -390,7 +405,7 @@ def _choose_matcher(config: PreprocessConfig, pending_pairs: int) -> str:
     if execution.matcher != "auto":
         return execution.matcher
     jobs = execution.jobs
-    workers = (os.cpu_count() or 1) if jobs == -1 else (1 if execution.backend == "dask" else jobs)
+    workers = usable_cores() if jobs == -1 else (1 if execution.backend == "dask" else jobs)
     for name, min_pairs in AUTO_MIN_PAIRS_PER_WORKER.items():
         if pending_pairs >= min_pairs * workers and NATIVE[name]() and engine(name) is not None:
             return name
@@ -444,10 +459,9 @@ def _run(out, plans, config, fp, intrinsics, distortion, overwrite, progress, pr
 
     reused, work, seq_units = _plan_work(out, plans, config, fp)
     # no more workers than the run has tasks: a worker beyond them only costs its start (--jobs 64 for
-    # 2 units: 9.5 s against 1 s); one size for every phase, so loky keeps its pool between them
-    jobs, tasks_total = config.execution.jobs, sum(w.num_tasks for w in work)
-    if tasks_total < ((os.cpu_count() or 1) if jobs == -1 else jobs):  # -1: one per core
-        jobs = max(tasks_total, 1)
+    # 2 units: 9.5 s against 1 s); one size for every phase, so loky keeps its pool between them; at
+    # least two where more than one was asked for, so the work stays in worker processes
+    jobs = capped_jobs(config.execution.jobs, sum(w.num_tasks for w in work))
     _keep_finished_graphs(out, plans, {w.plan.sequence.name for w in work})
     in_flight = Counter({w.plan.sequence.name: w.num_tasks for w in work})
     pending_pairs = sum(u.num_pairs for w in work for u in w.units)

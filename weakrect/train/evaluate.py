@@ -246,7 +246,10 @@ def evaluate(
         raise InputError("need 0 <= --min-depth < --max-depth")
     if out is not None:  # a folder that cannot take the result is said before the scoring, not after
         out = Path(out)
-        out.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"--out {out}: its folder cannot be made ({exc.strerror or exc})") from exc
         if out.is_dir() or not os.access(out.parent, os.W_OK):
             raise InputError(f"--out {out}: {'a folder' if out.is_dir() else 'its folder cannot be written'}")
     predictor = DepthPredictor(run_or_checkpoint, device, precision)
@@ -254,7 +257,8 @@ def evaluate(
     measured = in_range = 0  # ground-truth pixels with a depth (inside the crop), and those scored
     read: list[np.ndarray] = []  # a sample of each frame's depth as read, for a message about its units
     unscored: list[str] = []  # frames with no ground-truth pixel in range
-    not_finite: list[str] = []  # frames where the network's depth is not finite
+    not_finite: list[str] = []  # frames where the network's depth is nowhere finite
+    partly_finite: list[str] = []  # frames where it is not finite at some pixels
     aspects: set[str] = set()  # what the frames' shapes say (warned once each)
     train_aspect = predictor.size[0] / predictor.size[1]
     for frame in find_frames(frames)[::stride]:
@@ -269,10 +273,11 @@ def evaluate(
         # scored at the ground truth's own size (as monodepth2 and SC-Depth do): shrinking a sparse
         # LiDAR map to the image's size would drop most of its points
         pred = predictor(rgb, gt.shape)
-        if not np.isfinite(pred).all():
-            not_finite.append(frame.name)
+        finite = np.isfinite(pred)
+        if not finite.all():
+            (not_finite if not finite.any() else partly_finite).append(frame.name)
         model_rows.append(depth_metrics(pred, gt, min_depth, max_depth, mask))
-        if model_rows[-1] is None:
+        if model_rows[-1] is None and finite.any():  # a frame with no finite depth is the network's fault
             unscored.append(frame.name)
         correlations.append(disparity_correlation(pred, gt, min_depth, max_depth, mask))
         constant_rows.append(depth_metrics(np.ones_like(gt), gt, min_depth, max_depth, mask))
@@ -294,14 +299,16 @@ def evaluate(
         # (min_depth, max_depth) says the depth was read in the wrong units
         gt_in_range=in_range / measured if measured else None,
     )
-    if not_finite:
-        what = "every frame" if len(not_finite) == len(model_rows) else f"{len(not_finite)} of {len(model_rows)} frames"
+    if not_finite or partly_finite:
+        bad = not_finite + partly_finite
+        everywhere = len(not_finite) == len(model_rows)
+        what = "every frame" if everywhere else f"{len(bad)} of {len(model_rows)} frames"
         message = (
-            f"the network of {predictor.path} (step {predictor.step}) predicts non-finite depth on {what} "
-            f"({', '.join(not_finite[:3])}{', ...' if len(not_finite) > 3 else ''}): its training diverged"
+            f"the network of {predictor.path} (step {predictor.step}) predicts non-finite depth "
+            f"{'everywhere on' if everywhere else 'on'} {what} ({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''})"
         )
-        if len(not_finite) == len(model_rows):
-            raise WeakrectError(message)
+        if everywhere:
+            raise WeakrectError(f"{message}: its training diverged")
         log.warning("%s; those pixels are not scored", message)
     if result["num_images"] == 0:
         values = np.concatenate(read) if read else np.empty(0)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import http.client
 import logging
-import os
 import socket
 import urllib.request
 from pathlib import Path
@@ -20,6 +19,7 @@ from urllib.parse import urlparse
 import torch
 
 from ..errors import InputError, WeakrectError
+from ..io import atomic
 from .resnet import load_torchvision_state
 
 log = logging.getLogger("weakrect")
@@ -49,40 +49,51 @@ def _reachable(url: str, timeout: float) -> str | None:
 
 def fetch_file(url: str, path: Path, sha256_prefix: str | None = None, timeout: float = READ_TIMEOUT_S) -> None:
     """Download ``url`` to ``path``, creating its folder: into a ``.partial`` file beside it, checked
-    (the length the server announced, the SHA-256's leading hex digits when given), then renamed, so
-    an interrupted or corrupt transfer never leaves a file at ``path``. A connection or read that
-    stalls for ``timeout`` seconds fails. Raises WeakrectError (exit code 1) on any failure."""
+    (the length the server announced, the SHA-256's leading hex digits when given), flushed to disk
+    and renamed (``weakrect.io.atomic``), so an interrupted or corrupt transfer never leaves a file at
+    ``path``. A connection or read that stalls for ``timeout`` seconds fails. Raises WeakrectError
+    (exit code 1) on any failure, a folder that cannot be made included."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
     digest, received = hashlib.sha256(), 0
     request = urllib.request.Request(url, headers={"User-Agent": "weakrect"})
     try:
-        with urllib.request.urlopen(request, timeout=timeout) as response, open(partial, "wb") as out:
-            announced = response.headers.get("Content-Length")
-            size = f"{int(announced) / 1e6:.1f} MB" if announced and announced.isdigit() else "size unknown"
-            log.info("fetching %s (%s) into %s", url, size, path)
-            while chunk := response.read(1 << 20):
-                out.write(chunk)
-                digest.update(chunk)
-                received += len(chunk)
-        if announced and announced.isdigit() and received != int(announced):
-            raise WeakrectError(f"fetching {url}: received {received} bytes of the {announced} announced")
-        if sha256_prefix and not digest.hexdigest().startswith(sha256_prefix):
-            raise WeakrectError(
-                f"fetching {url}: the file's SHA-256 {digest.hexdigest()[:16]}... does not start with {sha256_prefix}"
-            )
-        os.replace(partial, path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic.atomic_path(path, unique=True) as partial:
+            with urllib.request.urlopen(request, timeout=timeout) as response, open(partial, "wb") as out:
+                announced = response.headers.get("Content-Length")
+                size = f"{int(announced) / 1e6:.1f} MB" if announced and announced.isdigit() else "size unknown"
+                log.info("fetching %s (%s) into %s", url, size, path)
+                while chunk := response.read(1 << 20):
+                    out.write(chunk)
+                    digest.update(chunk)
+                    received += len(chunk)
+            if announced and announced.isdigit() and received != int(announced):
+                raise WeakrectError(f"fetching {url}: received {received} bytes of the {announced} announced")
+            if sha256_prefix and not digest.hexdigest().startswith(sha256_prefix):
+                raise WeakrectError(
+                    f"fetching {url}: the file's SHA-256 {digest.hexdigest()[:16]}... does not start with "
+                    f"{sha256_prefix}"
+                )
     except (OSError, ValueError, http.client.HTTPException) as exc:  # URLError and timeouts are OSErrors
         raise WeakrectError(f"fetching {url} failed: {exc}") from exc
-    finally:
-        partial.unlink(missing_ok=True)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def imagenet_state(timeout: float = CONNECT_TIMEOUT_S) -> dict[str, torch.Tensor]:
     """The ImageNet ResNet-18 state dict, from the hub cache or fetched into it (its folder created,
-    the file's hash checked); InputError offline, WeakrectError when the transfer fails."""
+    the file's hash checked, also a cached file's: a damaged one is fetched again); InputError
+    offline, WeakrectError when the transfer fails."""
     path = imagenet_cache_path()
+    if path.is_file() and not _sha256(path).startswith(IMAGENET_SHA256_PREFIX):
+        log.warning("%s does not hash to its name's %s (damaged): fetching it again", path, IMAGENET_SHA256_PREFIX)
+        path.unlink()
     if not path.is_file():
         problem = _reachable(IMAGENET_URL, timeout)
         if problem:

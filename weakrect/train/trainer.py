@@ -25,6 +25,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import signal
 import time
 from collections import Counter
@@ -327,16 +328,44 @@ def _check_resumable(ckpt: dict[str, Any], cfg: TrainConfig, datasets: list[dict
         raise ConfigError("--resume with other datasets than the run was trained on")
 
 
-def _cpu_copy(obj: Any) -> Any:
-    """A copy of a (nested) state dict with every tensor copied to the CPU, so later updates of the
-    live tensors do not reach it."""
-    if isinstance(obj, torch.Tensor):
-        return obj.detach().to("cpu", copy=True)
-    if isinstance(obj, dict):
-        return {k: _cpu_copy(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_cpu_copy(v) for v in obj)
-    return obj
+PREVIOUS, DIVERGED = "previous", "diverged"  # checkpoints kept beside last.pt and model.pt (see _train)
+
+
+def _aside(path: Path, tag: str) -> Path:
+    """``last.pt`` -> ``last.<tag>.pt``: a checkpoint kept beside the current one."""
+    return path.with_name(f"{path.stem}.{tag}{path.suffix}")
+
+
+def _link_or_copy(source: Path, target: Path) -> None:
+    """``target`` as another name of ``source`` (a hard link: instant, and ``source`` is never missing
+    meanwhile), or a copy where the file system has no hard links."""
+    target.unlink(missing_ok=True)
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)
+
+
+def _keep_aside(paths: tuple[Path, ...], tag: str) -> None:
+    for path in paths:
+        if path.is_file():
+            _link_or_copy(path, _aside(path, tag))
+
+
+def _restore_previous(paths: tuple[Path, ...]) -> bool:
+    """Keep each of ``paths`` as ``*.diverged.pt`` and put its ``*.previous.pt`` back in its place;
+    True when there was a previous one (else the path is removed: no checkpoint before it)."""
+    restored = False
+    for path in paths:
+        if path.is_file():
+            _link_or_copy(path, _aside(path, DIVERGED))
+        previous = _aside(path, PREVIOUS)
+        if previous.is_file():
+            os.replace(previous, path)
+            restored = True
+        else:
+            path.unlink(missing_ok=True)
+    return restored
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
@@ -550,9 +579,9 @@ def _train(
     }
     atomic.write_json(run / "config.json", info)
 
-    def snapshot(step: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    def save(step: int, provisional: bool = False) -> Path:
         # the weights alone (RUN/model.pt, what eval and sharing need) apart from the training state
-        # (checkpoints/last.pt: weights, optimiser moments, step; what --resume needs), copied now
+        # (checkpoints/last.pt: weights, optimiser moments, step; what --resume needs)
         about = {
             "step": step,
             "config": to_dict(cfg),
@@ -563,26 +592,24 @@ def _train(
             "weakrect_version": __version__,
         }
         weights = {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
-        moments = _cpu_copy(optimizer.state_dict())
-        state = {"model": weights, "optimizer": moments, RNG_KEY: generator.get_state(), **about}
-        return state, {"weights": weights, **about}
-
-    def write(snap: tuple[dict[str, Any], dict[str, Any]]) -> Path:
-        state, shared = snap
+        state = {"model": weights, "optimizer": optimizer.state_dict(), RNG_KEY: generator.get_state(), **about}
+        if provisional:
+            _keep_aside((last, run / MODEL), PREVIOUS)
         _atomic_torch_save(state, last)  # first, so that a model.pt always has a last.pt to resume from
-        _atomic_torch_save(shared, run / MODEL)
+        _atomic_torch_save({"weights": weights, **about}, run / MODEL)
         if cfg.runtime.keep_checkpoints:
-            _atomic_torch_save(state, ckpt_dir / f"step_{state['step']:07d}.pt")
-        progress("checkpoint", step=state["step"], model=run / MODEL)
+            _atomic_torch_save(state, ckpt_dir / f"step_{step:07d}.pt")
+        progress("checkpoint", step=step, model=run / MODEL)
         return last
 
-    def save(step: int) -> Path:
-        return write(snapshot(step))
-
-    # A checkpoint taken during training is written only once the next step's loss is finite: the
-    # update before it may have diverged (the weights finite, the next forward not), and the
-    # checkpoint a non-finite loss points to must be one to resume from.
-    pending: tuple[dict[str, Any], dict[str, Any]] | None = None
+    # A checkpoint taken while training is provisional until the next step's loss is finite: the
+    # update before it may have diverged (its weights finite, the next forward not). The checkpoint it
+    # replaces is kept beside it (last.previous.pt, model.previous.pt) until then; a non-finite loss
+    # puts that one back and keeps the suspect one as last.diverged.pt and model.diverged.pt. A run
+    # killed in between resumes from the provisional one and settles it at its first step.
+    provisional = _aside(last, PREVIOUS).is_file()
+    saved_step: int | None = start if last.is_file() and not provisional else None  # the step last.pt holds
+    previous_step: int | None = None
 
     step = start
     first_loss = last_loss = None
@@ -607,13 +634,23 @@ def _train(
                 values = {k: float(v.detach()) for k, v in terms.items()}
                 loss = values["loss"]
                 if not math.isfinite(loss):
-                    kept = f"the last checkpoint is {last}" if last.is_file() else "no checkpoint was written yet"
-                    if pending is not None:  # its weights gave this loss: not one to resume from
-                        kept += f" (the state after step {step}, which gave this loss, was not saved)"
+                    if provisional and last.is_file():  # the checkpoint of this very state: set aside
+                        restored = _restore_previous((last, run / MODEL))
+                        before = f" (step {previous_step})" if previous_step is not None else ""
+                        kept = (
+                            f"the last checkpoint is {last}{before}; step {step}'s, whose weights gave this loss, "
+                            f"is kept as {_aside(last, DIVERGED)}"
+                            if restored
+                            else f"no checkpoint before step {step}'s, whose weights gave this loss (kept as "
+                            f"{_aside(last, DIVERGED)})"
+                        )
+                    else:
+                        kept = f"the last checkpoint is {last}" if last.is_file() else "no checkpoint was written yet"
                     raise WeakrectError(f"the loss is {loss} at step {step + 1}; {kept}")
-                if pending is not None:
-                    write(pending)
-                    pending = None
+                if provisional:  # the last checkpoint's weights gave a finite loss: it stands
+                    for path in (last, run / MODEL):
+                        _aside(path, PREVIOUS).unlink(missing_ok=True)
+                    provisional = False
                 optimizer.zero_grad(set_to_none=True)
                 terms["loss"].backward()
                 optimizer.step()
@@ -640,7 +677,9 @@ def _train(
                 if stop.requested:
                     break
                 if step % cfg.runtime.checkpoint_every == 0 and step < total:
-                    pending = snapshot(step)  # written once the next step's loss is finite
+                    previous_step, saved_step = saved_step, step
+                    save(step, provisional=True)  # it stands once the next step's loss is finite
+                    provisional = True
                     if val_set is not None:
                         _write_validation(metrics, step, model, val_set, cfg, device)
             save(step)
