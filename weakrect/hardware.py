@@ -18,6 +18,14 @@ BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 INT8_CPU_FLAGS = ("amx_int8", "avx512_vnni", "avx_vnni")
 
 
+def usable_cores() -> int:
+    """The cores this process may use, as joblib counts them for ``--jobs -1`` (affinity and cgroup
+    quotas included: a container or a Slurm job of 4 CPUs on a 64-core host has 4)."""
+    import joblib  # not at import time: preprocess workers import this module
+
+    return max(1, int(joblib.cpu_count()))
+
+
 def parse_cpuinfo(text: str) -> dict[str, str]:
     """The first processor's fields of a /proc/cpuinfo text ("vendor_id", "flags", ...)."""
     fields: dict[str, str] = {}

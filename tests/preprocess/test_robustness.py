@@ -592,10 +592,11 @@ def test_the_worker_cap_counts_the_cores_joblib_counts_and_keeps_two(monkeypatch
     tasks, never fewer than two when more than one was asked for."""
     import joblib
 
+    from weakrect import hardware
     from weakrect.preprocess import driver
 
     monkeypatch.setattr(joblib, "cpu_count", lambda *a, **k: 4)
-    assert driver.usable_cores() == 4
+    assert hardware.usable_cores() == 4
     assert [driver.capped_jobs(-1, n) for n in (0, 1, 3, 4, 100)] == [2, 2, 3, 4, 4]
     assert [driver.capped_jobs(64, n) for n in (1, 10, 100)] == [2, 10, 64]
     assert driver.capped_jobs(1, 100) == 1 and driver.capped_jobs(2, 1) == 2

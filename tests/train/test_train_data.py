@@ -150,12 +150,13 @@ def test_the_loader_starts_no_more_workers_than_cores_and_gives_the_same_batches
     """``runtime.num_workers`` 4 (the default) on 2 cores started 4 processes, and torch warned about
     them twice; the loader now takes at most the cores this process may use, and the samples do not
     depend on how many there are."""
-    import os
     import warnings
+
+    from weakrect.hardware import usable_cores
 
     refs = list_pairs([dataset["dataset"]])
     ds = PairDataset(refs, shuffle=True, seed=3)
-    cores = len(os.sched_getaffinity(0))
+    cores = usable_cores()
     loader = make_loader(ds, 4, 0, 12, 64)
     assert loader.num_workers == min(64, cores)
     with warnings.catch_warnings():

@@ -11,10 +11,10 @@ import click
 
 from ..config import to_dict, to_toml
 from ..errors import InputError, NothingKeptError
+from ..hardware import usable_cores
 from ..io.intrinsics import parse_distortion_option, parse_intrinsics_option
 from ..preprocess import PreprocessConfig, preprocess, resolve_config
 from ..preprocess.config import DEFAULT_PRESET, ExecutionConfig, presets
-from ..preprocess.driver import usable_cores
 from ..preprocess.filters import REASONS
 from . import ui
 from .app import main
@@ -133,7 +133,7 @@ def workers_text(execution: ExecutionConfig, ran: int | None = None) -> str:
     if execution.backend == "sequential":
         return "in this process"
     asked = usable_cores() if execution.jobs == -1 else execution.jobs
-    jobs = asked if ran is None else (usable_cores() if ran == -1 else ran)
+    jobs = asked if ran is None else ran
     if jobs == 1:
         return "in this process" + (" (one task)" if asked > 1 else "")
     if jobs < asked:

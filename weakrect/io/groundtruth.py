@@ -31,11 +31,19 @@ def frame_stem(name: str) -> str:
 
 
 def colour_depth_frames(folder: str | os.PathLike) -> list[tuple[str, Path | StackedDepth]]:
+    """:func:`colour_frames_and_depth`'s frames with depth alone."""
+    return colour_frames_and_depth(folder)[0]
+
+
+def colour_frames_and_depth(
+    folder: str | os.PathLike,
+) -> tuple[list[tuple[str, Path | StackedDepth]], list[str]]:
     """``(colour frame, depth map)`` of every frame with depth: the 7-Scenes layout (``*.color.jpg``
     beside ``*.depth.png``); ``color/`` (or a KITTI sequence's ``image_2/``, else ``image_0/``) and
     ``depth/`` folders matched by stem (depth ``.png``, or ``.npy`` in metres); or SC-SfMLearner's
     NYUv2 test, ``color/`` beside one ``depth.npy`` of (frames, height, width) metres in the colour
-    frames' sorted order. Colour frames are named relative to ``folder``, in natural order.
+    frames' sorted order. Colour frames are named relative to ``folder``, in natural order; the second
+    list names the layout's colour frames that have no depth map.
 
     InputError when a stacked ``depth.npy`` holds another number of maps than ``color/`` has frames,
     or when the frames' names sort differently in natural and in plain order (which of the two the
@@ -44,7 +52,11 @@ def colour_depth_frames(folder: str | os.PathLike) -> list[tuple[str, Path | Sta
     colour = next((d for d in ("color", *KITTI_IMAGE_DIRS) if (folder / d).is_dir()), None)
     if colour is not None and (folder / "depth").is_dir():
         depths = {p.stem: p for p in (folder / "depth").iterdir() if p.suffix.lower() in (".png", ".npy")}
-        return [(f"{colour}/{f}", depths[Path(f).stem]) for f in frame_names(folder / colour) if Path(f).stem in depths]
+        names = frame_names(folder / colour)
+        return (
+            [(f"{colour}/{f}", depths[Path(f).stem]) for f in names if Path(f).stem in depths],
+            [f"{colour}/{f}" for f in names if Path(f).stem not in depths],
+        )
     if (folder / "color").is_dir() and (folder / "depth.npy").is_file():
         stack, names = folder / "depth.npy", frame_names(folder / "color")
         count = stacked_depth_count(stack)
@@ -55,13 +67,15 @@ def colour_depth_frames(folder: str | os.PathLike) -> list[tuple[str, Path | Sta
                 f"the frames of {folder / 'color'} sort differently by number and by name (e.g. {names[0]}), so "
                 f"which frame each map of {stack} belongs to is ambiguous; name them with zero-padded numbers"
             )
-        return [(f"color/{f}", StackedDepth(stack, i)) for i, f in enumerate(names)]
-    out = []
+        return [(f"color/{f}", StackedDepth(stack, i)) for i, f in enumerate(names)], []
+    out, without = [], []
     for f in frame_names(folder):
         depth = folder / f"{frame_stem(f)}.depth.png"
         if depth.is_file():
             out.append((f, depth))
-    return out
+        elif colour is None and (folder / f).is_file():
+            without.append(f)
+    return out, without
 
 
 def frame_pose(folder: str | os.PathLike, frame: str) -> np.ndarray:

@@ -94,18 +94,10 @@ class SequenceWork:
         return len(self.units) + len(self.pose_units or []) + -(-len(self.feature_keys) // FEATURE_CHUNK)
 
 
-def usable_cores() -> int:
-    """The cores this process may use, as joblib counts them for ``--jobs -1`` (affinity and cgroup
-    quotas included: a container or a Slurm job of 4 CPUs on a 64-core host has 4)."""
-    import joblib
-
-    return max(1, int(joblib.cpu_count()))
-
-
 def capped_jobs(jobs: int, tasks: int) -> int:
     """``--jobs`` (-1: one per usable core) capped at the run's ``tasks``, but never below two when
     more than one was asked for (the work stays in worker processes)."""
-    asked = usable_cores() if jobs == -1 else jobs
+    asked = hardware.usable_cores() if jobs == -1 else jobs
     return asked if asked <= 1 or tasks >= asked else max(tasks, 2)
 
 
@@ -405,7 +397,7 @@ def _choose_matcher(config: PreprocessConfig, pending_pairs: int) -> str:
     if execution.matcher != "auto":
         return execution.matcher
     jobs = execution.jobs
-    workers = usable_cores() if jobs == -1 else (1 if execution.backend == "dask" else jobs)
+    workers = hardware.usable_cores() if jobs == -1 else (1 if execution.backend == "dask" else jobs)
     for name, min_pairs in AUTO_MIN_PAIRS_PER_WORKER.items():
         if pending_pairs >= min_pairs * workers and NATIVE[name]() and engine(name) is not None:
             return name
@@ -475,7 +467,7 @@ def _run(out, plans, config, fp, intrinsics, distortion, overwrite, progress, pr
         reused_kept=sum(r["kept_pairs"] for r in reused),
         sequences=len(plans),
         feature_frames=sum(len(w.feature_keys) for w in work),
-        workers=jobs,  # what will run the tasks (-1: one per core)
+        workers=jobs,  # how many workers will run the tasks
     )
     matcher = _choose_matcher(config, pending_pairs)
 

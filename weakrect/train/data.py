@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader, Dataset
 from ..dataset.api import PairReader
 from ..dataset.reader import PairRef, list_pairs
 from ..errors import InputError
+from ..hardware import usable_cores
 from .geometry import scale_intrinsics
 
 #: SC-Depth's input normalisation (SC-SfMLearner ``train.py``, sc_depth_pl ``SC_Depth*.py``), per channel.
@@ -367,8 +368,7 @@ def make_loader(
     """Batches of stream positions ``start .. stop - 1`` in order (see the module docstring). At most
     as many loader processes as this process may use cores (``num_workers`` above it only adds
     processes that wait, and torch's warning about them); the samples are the same for any number."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    num_workers = min(num_workers, cores)
+    num_workers = min(num_workers, usable_cores())
     return DataLoader(
         _Stream(dataset),
         batch_size=batch_size,

@@ -37,8 +37,8 @@ import torch.nn.functional as F
 from ..errors import InputError, WeakrectError
 from ..io import atomic
 from ..io.depth import StackedDepth, read_depth
-from ..io.frames import frame_names, read_frame_strict
-from ..io.groundtruth import KITTI_IMAGE_DIRS, colour_depth_frames, frame_stem
+from ..io.frames import read_frame_strict
+from ..io.groundtruth import colour_frames_and_depth, frame_stem
 from .data import normalize
 from .networks import DISP_ALPHA, DISP_BETA, DispResNet
 from .precision import autocast, resolve_precision
@@ -147,19 +147,13 @@ def find_frames(folder: str | os.PathLike) -> list[Frame]:
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder} is not a folder")
-    found = colour_depth_frames(folder)
+    found, without = colour_frames_and_depth(folder)
     frames = [Frame(frame_stem(Path(f).name), folder / f, depth) for f, depth in found]
-    colour = next((d for d in ("color", *KITTI_IMAGE_DIRS) if (folder / d).is_dir()), None)
-    if colour is not None and (folder / "depth").is_dir():
-        names = [f"{colour}/{f}" for f in frame_names(folder / colour)]
-    else:  # the 7-Scenes layout (a stacked depth.npy has one map a frame, checked)
-        names = [f for f in frame_names(folder) if (folder / f).is_file()] if colour is None else []
-    without = [n for n in names if n not in {f for f, _ in found}]
     if frames and without:
         log.warning(
             "%d of %d colour frames in %s have no depth map and are not scored (%s%s)",
             len(without),
-            len(names),
+            len(found) + len(without),
             folder,
             ", ".join(without[:3]),
             ", ..." if len(without) > 3 else "",
@@ -345,9 +339,7 @@ def evaluate(
         )
     if pairs is not None:
         result["motion"] = motion_agreement(predictor.path, pairs, device=device)
-    if out is not None:
-        out = Path(out)
-        out.parent.mkdir(parents=True, exist_ok=True)
+    if out is not None:  # its folder made and checked before the scoring
         atomic.write_json(out, result)
     return result
 
